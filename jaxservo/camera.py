@@ -1,0 +1,167 @@
+"""Pinhole camera model (paper section II-A).
+
+Frame convention (used everywhere in jaxservo): the camera frame has z forward
+along the optical axis, x right and y down (OpenCV / ViSP). Pixel coordinates
+``uv = (u, v)`` have u to the right, v down, and the centre of the top-left
+pixel at (0, 0); the image covers [-0.5, width - 0.5] x [-0.5, height - 0.5].
+
+MuJoCo cameras look along their -z axis with +y up. A point or vector in a
+MuJoCo camera frame maps to this frame by ``R_cv_mj = diag(1, -1, -1)``, applied
+to points and to both halves of a twist (:func:`mujoco_to_camera`).
+
+All functions broadcast over leading axes of their point arguments and are pure,
+so they ``jit`` and ``vmap``; the library never calls ``jit`` itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+#: Rotation from a MuJoCo camera frame (-z forward, +y up) to the camera frame
+#: used here (z forward, y down). It is its own inverse.
+R_CV_MJ = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics, a frozen pytree.
+
+    ``fx, fy, cx, cy`` (pixels) are traced leaves, so a batch of cameras can be
+    ``vmap``-ed over and differentiated; ``width, height`` (pixels) are static.
+    No skew and no distortion (RECONSTRUCTION.md section 1).
+    """
+
+    fx: Array | float
+    fy: Array | float
+    cx: Array | float
+    cy: Array | float
+    width: int = dataclasses.field(default=1280, metadata=dict(static=True))
+    height: int = dataclasses.field(default=1024, metadata=dict(static=True))
+
+    @property
+    def K(self) -> Array:
+        """The (3, 3) intrinsic matrix."""
+        fx, fy, cx, cy = (jnp.asarray(t) for t in (self.fx, self.fy, self.cx, self.cy))
+        zero, one = jnp.zeros_like(fx), jnp.ones_like(fx)
+        return jnp.stack([jnp.stack([fx, zero, cx]), jnp.stack([zero, fy, cy]), jnp.stack([zero, zero, one])])
+
+    def astype(self, dtype) -> Camera:
+        """The same camera with its intrinsics cast to ``dtype``."""
+        cast = lambda t: jnp.asarray(t, dtype)  # noqa: E731
+        return dataclasses.replace(
+            self, fx=cast(self.fx), fy=cast(self.fy), cx=cast(self.cx), cy=cast(self.cy)
+        )
+
+
+jax.tree_util.register_dataclass(
+    Camera, data_fields=["fx", "fy", "cx", "cy"], meta_fields=["width", "height"]
+)
+
+#: Pixel pitch of the FLEA3 FL3-U3-13E4C-C sensor (e2v EV76C560, 1/1.8"), metres.
+FLEA3_PIXEL_PITCH = 5.3e-6
+#: Focal length of the lens assumed for the paper's camera, metres.
+FLEA3_LENS_FOCAL = 12e-3
+
+
+def flea3(dtype=None) -> Camera:
+    """The paper's camera: Point Grey FLEA3 FL3-U3-13E4C-C, 1280 x 1024 pixels.
+
+    The paper does not give the lens. We assume a 12 mm C-mount lens, the usual
+    choice for this 1/1.8" sensor at a working distance of 0.2-0.7 m, and the
+    sensor's 5.3 um pixel pitch (e2v EV76C560 data sheet), so
+    ``f = 12 mm / 5.3 um = 2264.2`` px (fx = fy, square pixels). The principal
+    point is the image centre, (639.5, 511.5) in the pixel-centre convention.
+    A 2 cm square then spans 181 px at 0.25 m and 70 px at 0.65 m.
+    """
+    f = FLEA3_LENS_FOCAL / FLEA3_PIXEL_PITCH
+    cam = Camera(fx=f, fy=f, cx=639.5, cy=511.5, width=1280, height=1024)
+    return cam.astype(dtype if dtype is not None else jnp.asarray(1.0).dtype)
+
+
+def project(camera: Camera, p_c: Array, *, z_min: float = 1e-9) -> Array:
+    """Perspective projection, ``(..., 3)`` camera-frame points [m] -> ``(..., 2)`` px.
+
+    ``u = fx x / z + cx``, ``v = fy y / z + cy``. Depths below ``z_min`` are
+    clamped so the result stays finite; use :func:`in_view` to mask them.
+    """
+    z = p_c[..., 2]
+    z_safe = jnp.where(z > z_min, z, z_min)
+    u = camera.fx * p_c[..., 0] / z_safe + camera.cx
+    v = camera.fy * p_c[..., 1] / z_safe + camera.cy
+    return jnp.stack([u, v], axis=-1)
+
+
+def normalize(camera: Camera, uv: Array) -> Array:
+    """Pixels ``(..., 2)`` -> normalized image coordinates ``xy = (X, Y)``, ``(..., 2)``."""
+    x = (uv[..., 0] - camera.cx) / camera.fx
+    y = (uv[..., 1] - camera.cy) / camera.fy
+    return jnp.stack([x, y], axis=-1)
+
+
+def denormalize(camera: Camera, xy: Array) -> Array:
+    """Normalized coordinates ``(..., 2)`` -> pixels ``(..., 2)``; inverse of :func:`normalize`."""
+    u = camera.fx * xy[..., 0] + camera.cx
+    v = camera.fy * xy[..., 1] + camera.cy
+    return jnp.stack([u, v], axis=-1)
+
+
+def ray(camera: Camera, uv: Array) -> Array:
+    """Pixels ``(..., 2)`` -> rays ``m = (X, Y, 1)``, ``(..., 3)``, so that ``p_c = z m``."""
+    xy = normalize(camera, uv)
+    return jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], axis=-1)
+
+
+def quantize(uv: Array) -> Array:
+    """Round pixels to integers, with a straight-through (identity) gradient."""
+    return uv + jax.lax.stop_gradient(jnp.round(uv) - uv)
+
+
+def pixel_noise(key: Array, uv: Array, sigma: Array | float) -> Array:
+    """``uv`` plus i.i.d. Gaussian noise of standard deviation ``sigma`` px."""
+    return uv + sigma * jax.random.normal(key, uv.shape, uv.dtype)
+
+
+def in_view(camera: Camera, p_c: Array, *, z_min: float = 1e-3, margin: float = 0.0) -> Array:
+    """Mask ``(...)``: the point is at least ``z_min`` m in front of the camera and
+    projects inside the image, ``margin`` px away from its border."""
+    uv = project(camera, p_c)
+    u, v = uv[..., 0], uv[..., 1]
+    inside = (
+        (u >= -0.5 + margin)
+        & (u <= camera.width - 0.5 - margin)
+        & (v >= -0.5 + margin)
+        & (v <= camera.height - 0.5 - margin)
+    )
+    return (p_c[..., 2] >= z_min) & inside
+
+
+def mujoco_to_camera(x_mj: Array) -> Array:
+    """Vectors ``(..., 3)`` in a MuJoCo camera frame -> the z-forward, y-down frame.
+
+    Applies ``R_cv_mj = diag(1, -1, -1)``; works for points and for either half
+    of a twist. The same function converts back (the rotation is an involution).
+    """
+    return _scale_last(x_mj, (1.0, -1.0, -1.0))
+
+
+camera_to_mujoco = mujoco_to_camera
+
+
+def twist_mujoco_to_camera(v_mj: Array) -> Array:
+    """Twists ``(..., 6)`` = (linear, angular) from a MuJoCo camera frame to ours."""
+    return _scale_last(v_mj, (1.0, -1.0, -1.0, 1.0, -1.0, -1.0))
+
+
+def rotation_mujoco_to_camera(R_w_mj: Array) -> Array:
+    """Camera orientation ``R_w_mj`` (MuJoCo ``cam_xmat``, (..., 3, 3)) -> ``R_w_c``."""
+    return _scale_last(R_w_mj, (1.0, -1.0, -1.0))
+
+
+def _scale_last(x: Array, signs: tuple[float, ...]) -> Array:
+    s = jnp.asarray(signs, x.dtype)
+    return x * s.reshape((1,) * (x.ndim - 1) + s.shape)

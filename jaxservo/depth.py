@@ -1,0 +1,592 @@
+"""Depth of feature points from a known geometric model (paper section III).
+
+Three points on a face with known pairwise distances ``(d12, d13, d23)`` and
+rays ``m_i = (X_i, Y_i, 1)`` satisfy ``p_i = z_i m_i`` and equations (17)-(19),
+``g_ij(z) = |z_i m_i - z_j m_j|^2 - d_ij^2 = 0``. They are evaluated in this
+difference form (not expanded), which keeps float32 accurate.
+
+All solvers are written for one problem and batched by the caller with
+``jax.vmap``; they never return NaN: bad input yields ``valid = False`` and
+finite numbers, with finite gradients. Depths are differentiable with respect
+to the pixels, the intrinsics and the distances by the implicit function
+theorem (:func:`implicit_root`, a ``jax.custom_jvp``), not by unrolling the
+iterations.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxservo._linalg import safe_norm, solve_small
+from jaxservo.camera import Camera, project, ray
+from jaxservo.geometry import FACE_PAIRS, TRIPLET_123, TRIPLET_124, Rectangle
+from jaxservo.p3p import p3p_candidates
+
+Array = jax.Array
+
+_TRIPLET_PAIRS = ((0, 1), (0, 2), (1, 2))
+#: Default number of Newton iterations from the closed-form candidates.
+NEWTON_ITERATIONS = 2
+#: Default number of Newton iterations from the paper's naive start.
+NAIVE_ITERATIONS = 50
+#: Default number of Levenberg-Marquardt iterations of the face refinement.
+FACE_ITERATIONS = 20
+#: Exact Newton steps on the least-squares gradient that finish the face refinement.
+NEWTON_POLISH = 2
+
+
+class DepthResult(NamedTuple):
+    """A depth estimate for n points and the candidates it was chosen from.
+
+    Attributes:
+      z: (n,) depths along the optical axis [m] (0 where nothing finite exists).
+      p_c: (n, 3) points in the camera frame [m], ``p_c = z m``.
+      valid: () bool, the estimate is trustworthy (see each solver).
+      residual: () max over point pairs of ``| |p_i - p_j| - d_ij |`` [m].
+      iterations: () int32, iterations taken by the chosen candidate.
+      candidates: (K, n) candidate depths [m].
+      candidate_valid: (K,) bool, candidate converged with positive depths.
+    """
+
+    z: Array
+    p_c: Array
+    valid: Array
+    residual: Array
+    iterations: Array
+    candidates: Array
+    candidate_valid: Array
+
+
+class TwoTripletResult(NamedTuple):
+    """The paper's two-triplet procedure (Tables VII-VIII).
+
+    Attributes:
+      result: the combined estimate of the four vertices (vertices 1 and 2 averaged).
+      z_123: (3,) depths of vertices 1, 2, 3 from triplet (1, 2, 3) [m].
+      z_124: (3,) depths of vertices 1, 2, 4 from triplet (1, 2, 4) [m].
+      difference: (2,) ``|z_123 - z_124|`` for vertices 1 and 2 [m] (Table VIII).
+      relative_difference: (2,) the same divided by the averaged depth.
+    """
+
+    result: DepthResult
+    z_123: Array
+    z_124: Array
+    difference: Array
+    relative_difference: Array
+
+
+# --------------------------------------------------------------------------
+# Implicit differentiation.
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0,))
+def implicit_root(F, z_star: Array, theta, active: Array) -> Array:
+    """Return ``z_star``, a root of ``F(z, theta) = 0`` (n equations in n unknowns),
+    differentiated by the implicit function theorem:
+    ``dz = -(dF/dz)^-1 (dF/dtheta) dtheta``.
+
+    ``z_star`` carries no derivative (compute it under ``stop_gradient``).
+    Where ``active <= 0.5`` or ``dF/dz`` is singular the derivative is zero.
+    ``F`` must be a module-level function (it is a static argument).
+    """
+    del F, theta, active
+    return z_star
+
+
+@implicit_root.defjvp
+def _implicit_root_jvp(F, primals, tangents):
+    z_star, theta, active = primals
+    _, theta_dot, _ = tangents
+    Fz = jax.jacfwd(F)(z_star, theta)
+    _, Ft = jax.jvp(lambda th: F(z_star, th), (theta,), (theta_dot,))
+    dz, ok = solve_small(Fz, -Ft)
+    ok = ok & (active > 0.5)
+    return z_star, jnp.where(ok, dz, jnp.zeros_like(dz))
+
+
+# --------------------------------------------------------------------------
+# Equations (17)-(19) and the paper's Newton iteration.
+
+
+def _pair_diffs(z: Array, m: Array, pairs) -> Array:
+    p = z[:, None] * m
+    idx = np.asarray(pairs)
+    return p[idx[:, 0]] - p[idx[:, 1]]
+
+
+def triplet_equations(z: Array, theta) -> Array:
+    """Equations (17)-(19), (3,): ``|z_i m_i - z_j m_j|^2 - d_ij^2``; ``theta = (m, d)``."""
+    m, d = theta
+    diff = _pair_diffs(z, m, _TRIPLET_PAIRS)
+    return jnp.sum(diff * diff, axis=-1) - d * d
+
+
+def distance_residual(z: Array, m: Array, d: Array, pairs) -> Array:
+    """Signed distance errors ``|z_i m_i - z_j m_j| - d_ij`` [m] for ``pairs``."""
+    return safe_norm(_pair_diffs(z, m, pairs), axis=-1) - d
+
+
+def _newton_step(z, rows, d2, tiny):
+    """One Newton step on (17)-(19) in scalar form; the Jacobian has the pattern
+    ``[[a, b, 0], [c, 0, e], [0, f, h]]`` (``dg_ij/dz_i = 2 (p_i - p_j).m_i``,
+    ``dg_ij/dz_j = -2 (p_i - p_j).m_j``) and is solved by Cramer's rule."""
+    p = [tuple(z[i] * rows[i][k] for k in range(3)) for i in range(3)]
+    diffs = [tuple(p[i][k] - p[j][k] for k in range(3)) for i, j in _TRIPLET_PAIRS]
+    dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
+    r0, r1, r2 = (d2[n] - dot(diffs[n], diffs[n]) for n in range(3))  # -g
+    a, b = 2 * dot(diffs[0], rows[0]), -2 * dot(diffs[0], rows[1])
+    c, e = 2 * dot(diffs[1], rows[0]), -2 * dot(diffs[1], rows[2])
+    f, h = 2 * dot(diffs[2], rows[1]), -2 * dot(diffs[2], rows[2])
+    det = -a * e * f - b * c * h
+    size = jnp.maximum(jnp.maximum(jnp.abs(a) + jnp.abs(b), jnp.abs(c) + jnp.abs(e)), jnp.abs(f) + jnp.abs(h))
+    ok = jnp.abs(det) > 64 * jnp.finfo(det.dtype).eps * size**3 + tiny
+    inv = 1.0 / jnp.where(ok, det, 1.0)
+    dz = (
+        (-r0 * e * f - b * r1 * h + b * e * r2) * inv,
+        (a * r1 * h - a * e * r2 - r0 * c * h) * inv,
+        (-a * r1 * f - b * c * r2 + r0 * c * f) * inv,
+    )
+    return dz, ok
+
+
+def newton_triplet(z0: Array, m: Array, d: Array, iterations: int):
+    """The paper's iterative solution: Newton on (17)-(19) from ``z0`` (3,).
+
+    Runs a fixed number of ``iterations`` (unrolled up to 8). Converged means
+    ``|g_ij| <= 64 eps (|p_i| + |p_j| + d_ij)^2`` for all three equations (about
+    a few ulps of distance). Returns ``(z (3,), converged (), residual () [m],
+    iterations_used ())``, where ``iterations_used`` counts steps that still
+    moved the depths by more than a few ulps.
+    """
+    tiny = jnp.finfo(m.dtype).tiny
+    eps = jnp.finfo(m.dtype).eps
+    rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
+    d2 = [d[n] * d[n] for n in range(3)]
+
+    def body(_, carry):
+        z, used = carry
+        zs = [z[i] for i in range(3)]
+        dz, ok = _newton_step(zs, rows, d2, tiny)
+        z_new = [zs[i] + dz[i] for i in range(3)]
+        step = ok & jnp.isfinite(z_new[0] + z_new[1] + z_new[2])
+        moved = jnp.abs(dz[0]) + jnp.abs(dz[1]) + jnp.abs(dz[2]) > 16 * eps * (
+            jnp.abs(zs[0]) + jnp.abs(zs[1]) + jnp.abs(zs[2])
+        )
+        z = jnp.stack([jnp.where(step, z_new[i], zs[i]) for i in range(3)])
+        return z, used + (step & moved).astype(jnp.int32)
+
+    carry = (z0, jnp.zeros((), jnp.int32))
+    if iterations <= 8:
+        for it in range(iterations):
+            carry = body(it, carry)
+    else:
+        carry = jax.lax.fori_loop(0, iterations, body, carry)
+    z, used = carry
+    p = z[:, None] * m
+    sizes = safe_norm(p, axis=-1)
+    g = triplet_equations(z, (m, d))
+    idx = np.asarray(_TRIPLET_PAIRS)
+    scale = sizes[idx[:, 0]] + sizes[idx[:, 1]] + d
+    converged = jnp.all(jnp.abs(g) <= 64 * eps * scale * scale) & jnp.all(jnp.isfinite(z))
+    res = jnp.max(jnp.abs(g) / (2 * jnp.maximum(d, tiny)))
+    return z, converged, res, used
+
+
+# --------------------------------------------------------------------------
+# Input checks.
+
+
+def _sanitize_rays(m: Array, d: Array, visible: Array | None):
+    """Replace non-finite input by harmless values; return (m, d, input_ok)."""
+    n = m.shape[0]
+    finite = jnp.all(jnp.isfinite(m)) & jnp.all(jnp.isfinite(d))
+    ok = finite & jnp.all(d > 0)
+    if visible is not None:
+        ok = ok & jnp.all(visible)
+    default_m = jnp.concatenate([jnp.eye(n, 2, dtype=m.dtype) * 0.1, jnp.ones((n, 1), m.dtype)], axis=-1)
+    m = jnp.where(jnp.isfinite(m), m, default_m)
+    d = jnp.where(jnp.isfinite(d) & (d > 0), d, jnp.ones_like(d))
+    return m, d, ok
+
+
+def _triplet_well_posed(m: Array, d: Array) -> Array:
+    """Rays not coplanar (pixels neither collinear nor coincident) and the
+    distances a proper triangle (strict triangle inequality).
+
+    Coplanarity is measured scale-free as ``|det(y1, y2, y3)| / max|y_i - y_j|^2``
+    for unit rays ``y`` (about the sine of the image triangle's smallest angle),
+    computed on differences to keep float32 meaningful.
+    """
+    eps = jnp.finfo(m.dtype).eps
+    y = m / safe_norm(m, axis=-1, keepdims=True)
+    e1, e2, e3 = y[1] - y[0], y[2] - y[0], y[2] - y[1]
+    vol = jnp.abs(jnp.dot(y[0], jnp.cross(e1, e2)))
+    span2 = jnp.maximum(jnp.maximum(e1 @ e1, e2 @ e2), e3 @ e3)
+    flat = vol <= 1e3 * eps * span2
+    d12, d13, d23 = d[0], d[1], d[2]
+    slack = jnp.minimum(jnp.minimum(d12 + d13 - d23, d12 + d23 - d13), d13 + d23 - d12)
+    return ~flat & (span2 > 0) & (slack > 1e-6 * jnp.max(d))
+
+
+# --------------------------------------------------------------------------
+# The triplet solver.
+
+
+def _triplet_candidates(m, d, method, z0, iterations):
+    if method == "p3p":
+        starts, start_ok = p3p_candidates(m, d)
+        iterations = NEWTON_ITERATIONS if iterations is None else iterations
+    elif method == "newton":
+        z0 = jnp.full((3,), 0.5, m.dtype) if z0 is None else jnp.asarray(z0, m.dtype)
+        starts, start_ok = z0[None, :], jnp.ones((1,), bool)
+        iterations = NAIVE_ITERATIONS if iterations is None else iterations
+    else:
+        raise ValueError(f"method must be 'p3p' or 'newton', got {method!r}")
+    z, conv, res, used = jax.vmap(lambda s: newton_triplet(s, m, d, iterations))(starts)
+    good = start_ok & conv & jnp.all(z > 0, axis=-1)
+    return z, good, res, used, starts
+
+
+def _finish(F, m, d, z_all, good, res, used, score, input_ok, pairs):
+    """Pick the lowest-``score`` good candidate, attach IFT gradients, sanitize."""
+    score = jnp.where(good, score, jnp.inf)
+    any_good = jnp.any(good)
+    k = jnp.where(any_good, jnp.argmin(score), jnp.argmin(res))
+    valid = any_good & input_ok
+    onehot = jnp.arange(z_all.shape[0]) == k
+    z_star = jax.lax.stop_gradient(jnp.sum(jnp.where(onehot[:, None], z_all, 0.0), axis=0))
+    z = implicit_root(F, z_star, (m, d), valid.astype(m.dtype))
+    z = jnp.where(jnp.isfinite(z), z, 0.0)
+    residual = jnp.max(jnp.abs(distance_residual(jax.lax.stop_gradient(z), m, d, pairs)))
+    return DepthResult(
+        z=z,
+        p_c=z[:, None] * m,
+        valid=valid,
+        residual=jnp.where(jnp.isfinite(residual), residual, jnp.inf),
+        iterations=jnp.sum(jnp.where(onehot, used, 0)),
+        candidates=jnp.where(jnp.isfinite(z_all), z_all, 0.0),
+        candidate_valid=good & input_ok,
+    )
+
+
+def triplet_from_rays(
+    m: Array,
+    d: Array,
+    *,
+    z_prior: Array | None = None,
+    method: str = "p3p",
+    z0: Array | None = None,
+    iterations: int | None = None,
+    visible: Array | None = None,
+) -> DepthResult:
+    """:func:`depth_from_triplet` on rays ``m`` (3, 3) instead of pixels."""
+    m, d, input_ok = _sanitize_rays(m, d, visible)
+    input_ok = input_ok & _triplet_well_posed(m, d)
+    m_s, d_s = jax.lax.stop_gradient(m), jax.lax.stop_gradient(d)
+    z_all, good, res, used, _ = _triplet_candidates(m_s, d_s, method, z0, iterations)
+    if z_prior is None:
+        score = res
+    else:
+        score = jnp.sum(jnp.abs(z_all - jax.lax.stop_gradient(z_prior)[None, :]), axis=-1)
+    return _finish(triplet_equations, m, d, z_all, good, res, used, score, input_ok, _TRIPLET_PAIRS)
+
+
+def depth_from_triplet(
+    camera: Camera,
+    uv: Array,
+    d: Array,
+    *,
+    z_prior: Array | None = None,
+    method: str = "p3p",
+    z0: Array | None = None,
+    iterations: int | None = None,
+    visible: Array | None = None,
+) -> DepthResult:
+    """Depths of three points from their pixels and pairwise distances, eqs. (17)-(19).
+
+    Args:
+      camera: intrinsics.
+      uv: (3, 2) pixels of points 1, 2, 3.
+      d: (3,) distances ``(d12, d13, d23)`` [m].
+      z_prior: optional (3,) depths (e.g. the previous frame) [m]; the good
+        candidate nearest to it (L1) is chosen. Without it, the good candidate
+        with the smallest residual is chosen: a triplet alone is ambiguous (up
+        to four exact roots), so prefer :func:`depth_from_face` when a fourth
+        vertex is seen.
+      method: ``"p3p"`` (default): Newton polish from each closed-form root of
+        :func:`jaxservo.p3p.p3p_candidates` (4 slots). ``"newton"``: the paper's
+        Newton iteration from the single start ``z0`` (default 0.5 m each),
+        which can converge to a wrong or negative root.
+      iterations: Newton iterations (default 2 from P3P roots, 50 from ``z0``).
+      visible: optional (3,) bool; any False makes the result invalid.
+
+    Returns:
+      :class:`DepthResult` with ``candidates`` (4, 3) (or (1, 3)). ``valid``:
+      well-posed input and an exact root (residual within a few ulps) with all
+      depths positive was found.
+    """
+    return triplet_from_rays(
+        ray(camera, uv), d, z_prior=z_prior, method=method, z0=z0, iterations=iterations, visible=visible
+    )
+
+
+# --------------------------------------------------------------------------
+# Four vertices of a rectangular face.
+
+_OPPOSITE = {0: 3, 3: 0, 1: 2, 2: 1}
+
+
+def _complete_rectangle(p_c: Array, missing: int) -> Array:
+    """The missing vertex of a rectangle from the other three (label order 1-4):
+    ``P_l = P_j + P_k - P_opposite(l)``."""
+    opp = _OPPOSITE[missing]
+    j, k = (i for i in range(4) if i not in (missing, opp))
+    return p_c[j] + p_c[k] - p_c[opp]
+
+
+def face_gradient(z: Array, theta) -> Array:
+    """(4,) gradient of ``0.5 sum (|z_i m_i - z_j m_j| - d_ij)^2`` over the six pairs;
+    its root is the least-squares face estimate. ``theta = (m (4, 3), d (6,))``."""
+    m, d = theta
+    return jax.grad(lambda zz: 0.5 * jnp.sum(distance_residual(zz, m, d, FACE_PAIRS) ** 2))(z)
+
+
+def refine_face(z0: Array, m: Array, d6: Array, iterations: int = FACE_ITERATIONS):
+    """Levenberg-Marquardt on all six pairwise distances of a four-vertex face.
+
+    Args: ``z0`` (4,) start [m], ``m`` (4, 3) rays, ``d6`` (6,) distances of
+    :data:`jaxservo.geometry.FACE_PAIRS`. Returns ``(z (4,), iterations_used ())``.
+    """
+    pairs = np.asarray(FACE_PAIRS)
+
+    def cost(z):
+        r = distance_residual(z, m, d6, FACE_PAIRS)
+        return 0.5 * jnp.sum(r * r)
+
+    def jac(z):
+        diff = _pair_diffs(z, m, FACE_PAIRS)
+        u = diff / jnp.maximum(safe_norm(diff, axis=-1, keepdims=True), jnp.finfo(z.dtype).tiny)
+        J = jnp.zeros((6, 4), z.dtype)
+        rows = jnp.arange(6)
+        J = J.at[rows, pairs[:, 0]].set(jnp.sum(u * m[pairs[:, 0]], axis=-1))
+        J = J.at[rows, pairs[:, 1]].add(-jnp.sum(u * m[pairs[:, 1]], axis=-1))
+        return J
+
+    eps = jnp.finfo(z0.dtype).eps
+
+    def body(_, carry):
+        z, mu, used = carry
+        r = distance_residual(z, m, d6, FACE_PAIRS)
+        J = jac(z)
+        H = J.T @ J
+        g = J.T @ r
+        c = 0.5 * jnp.sum(r * r)
+        H_damped = H + mu * jnp.diag(jnp.diag(H)) + eps * jnp.trace(H) * jnp.eye(4, dtype=z.dtype)
+        dz, ok = solve_small(H_damped, -g)
+        z_new = z + dz
+        c_new = cost(z_new)
+        better = ok & jnp.isfinite(c_new) & (c_new < c)
+        moved = better & (jnp.max(jnp.abs(dz)) > 4 * eps * jnp.max(jnp.abs(z)))
+        return (
+            jnp.where(better, z_new, z),
+            jnp.where(better, mu * 0.3, mu * 10.0),
+            used + moved.astype(jnp.int32),
+        )
+
+    init = (z0, jnp.asarray(1e-3, z0.dtype), jnp.zeros((), jnp.int32))
+    z, _, used = jax.lax.fori_loop(0, iterations, body, init)
+    # Gauss-Newton converges only linearly when rounded pixels leave a residual:
+    # finish with exact Newton steps on the gradient (full Hessian), so that the
+    # result is the stationary point the implicit-function derivative assumes.
+    theta = (m, d6)
+    for _ in range(NEWTON_POLISH):
+        g = face_gradient(z, theta)
+        H = jax.jacfwd(face_gradient)(z, theta)
+        dz, ok = solve_small(H, -g)
+        z_new = z + dz
+        g_new = face_gradient(z_new, theta)
+        take = ok & jnp.all(jnp.isfinite(z_new)) & (jnp.sum(g_new * g_new) < jnp.sum(g * g))
+        z = jnp.where(take, z_new, z)
+    return z, used
+
+
+def _reprojection_error(camera: Camera, p_c: Array, uv: Array) -> Array:
+    """(K,) pixel distance between ``project(p_c)`` (K, 3) and ``uv`` (2,); inf behind the camera."""
+    err = safe_norm(project(camera, p_c) - uv[None, :], axis=-1)
+    return jnp.where((p_c[..., 2] > 0) & jnp.isfinite(err), err, jnp.inf)
+
+
+def _missing_vertex(camera, m4, uv4, z3s, triplet):
+    """For candidate depths ``z3s`` (K, 3) of a face ``triplet``, the predicted
+    remaining vertex (K, 3) and its reprojection error against ``uv4`` [px]."""
+    idx = np.asarray(triplet)
+    missing = next(i for i in range(4) if i not in triplet)
+    m3 = m4[idx]
+
+    def predicted(z3):
+        p4 = jnp.zeros((4, 3), m4.dtype).at[idx].set(z3[:, None] * m3)
+        return _complete_rectangle(p4, missing)
+
+    p_missing = jax.vmap(predicted)(jax.lax.stop_gradient(z3s))
+    return p_missing, _reprojection_error(camera, p_missing, jax.lax.stop_gradient(uv4[missing]))
+
+
+def _face_ok(face: Rectangle) -> Array:
+    a, b = jnp.asarray(face.a), jnp.asarray(face.b)
+    return jnp.isfinite(a) & jnp.isfinite(b) & (a > 0) & (b > 0)
+
+
+def _best_triplet_seed(camera, m4, uv4, face, triplet):
+    """Candidates of a face ``triplet`` completed to four vertices, and the one whose
+    predicted remaining vertex reprojects best. Exact roots are preferred; without
+    one (rounded pixels), the raw closed-form candidates are used."""
+    idx = np.asarray(triplet)
+    missing = next(i for i in range(4) if i not in triplet)
+    m3, d3 = m4[idx], face.distances(triplet)
+    z_all, good, _, _, starts = _triplet_candidates(m3, d3, "p3p", None, None)
+    seeds = jnp.where(good[:, None], z_all, starts)
+    p_missing, reproj = _missing_vertex(camera, m4, uv4, seeds, triplet)
+    usable = jnp.all(seeds > 0, axis=-1) & jnp.isfinite(reproj)
+    # Exact roots first, then the fourth-vertex reprojection.
+    score = jnp.where(usable, reproj + jnp.where(good, 0.0, 1e6), jnp.inf)
+    k = jnp.argmin(score)
+    onehot = jnp.arange(seeds.shape[0]) == k
+    full = jnp.zeros((seeds.shape[0], 4), m4.dtype).at[:, idx].set(seeds).at[:, missing].set(p_missing[:, 2])
+    best = jnp.sum(jnp.where(onehot[:, None], full, 0.0), axis=0)
+    return best, jnp.any(usable), _triplet_well_posed(m3, d3), full
+
+
+def _face_seed(camera, m4, uv4, face):
+    """Start of the face refinement: the paper's two-triplet estimate (vertices 1, 2
+    averaged over triplets (1, 2, 3) and (1, 2, 4)), each triplet disambiguated by
+    its remaining vertex. Returns (seed (4,), ok, well_posed, candidates (8, 4))."""
+    s123, ok123, wp123, c123 = _best_triplet_seed(camera, m4, uv4, face, TRIPLET_123)
+    s124, ok124, wp124, c124 = _best_triplet_seed(camera, m4, uv4, face, TRIPLET_124)
+    both = jnp.concatenate([0.5 * (s123[:2] + s124[:2]), s123[2:3], s124[3:4]])
+    seed = jnp.where(ok123 & ok124, both, jnp.where(ok123, s123, s124))
+    cand = jnp.concatenate([c123, c124], axis=0)
+    return seed, ok123 | ok124, wp123 | wp124, jnp.where(jnp.isfinite(cand), cand, 0.0)
+
+
+def depth_from_face(
+    camera: Camera,
+    uv: Array,
+    face: Rectangle,
+    *,
+    method: str = "refine",
+    iterations: int = FACE_ITERATIONS,
+    max_residual: float = 0.05,
+    visible: Array | None = None,
+) -> DepthResult:
+    """Depths of the four vertices of a rectangular face from their pixels.
+
+    Args:
+      camera: intrinsics.
+      uv: (4, 2) pixels of vertices 1-4 in the paper's label order
+        (:mod:`jaxservo.geometry`).
+      face: the rectangle (sides ``a = d12``, ``b = d13``).
+      method: ``"refine"`` (default): P3P candidates of triplets (1, 2, 3) and
+        (1, 2, 4), each disambiguated by the reprojection of the face's
+        remaining vertex (``P_4 = P_2 + P_3 - P_1``), combined as in the paper,
+        then refined by Levenberg-Marquardt over all six pairwise distances; it
+        still answers when rounded pixels leave a triplet without an exact
+        root. ``"paper"``: the paper's two-triplet procedure alone
+        (:func:`two_triplet_depths`).
+      iterations: refinement iterations.
+      max_residual: for ``"refine"``, the largest distance error, as a fraction
+        of the shortest side, that still counts as valid.
+      visible: optional (4,) bool; any False makes the result invalid.
+
+    Returns:
+      :class:`DepthResult`; ``candidates`` (8, 4) are the candidates of
+      triplets (1, 2, 3) then (1, 2, 4), completed with the predicted remaining
+      vertex.
+    """
+    if method == "paper":
+        return two_triplet_depths(camera, uv, face, visible=visible).result
+    if method != "refine":
+        raise ValueError(f"method must be 'refine' or 'paper', got {method!r}")
+    m4 = ray(camera, uv)
+    d6 = face.pair_distances()
+    m4, d6, input_ok = _sanitize_rays(m4, d6, visible)
+    input_ok = input_ok & _face_ok(face)
+    uv = jnp.where(jnp.isfinite(uv), uv, 0.0)
+    m4_s, d6_s = jax.lax.stop_gradient(m4), jax.lax.stop_gradient(d6)
+    seed, seed_ok, well_posed, cand = _face_seed(camera, m4_s, jax.lax.stop_gradient(uv), face)
+    input_ok = input_ok & well_posed
+    z_ref, used_ref = refine_face(seed, m4_s, d6_s, iterations)
+    resid = jnp.max(jnp.abs(distance_residual(z_ref, m4_s, d6_s, FACE_PAIRS)))
+    valid = (
+        input_ok
+        & seed_ok
+        & jnp.all(z_ref > 0)
+        & jnp.all(jnp.isfinite(z_ref))
+        & (resid <= max_residual * jnp.min(d6_s))
+    )
+    z = implicit_root(face_gradient, z_ref, (m4, d6), valid.astype(m4.dtype))
+    z = jnp.where(jnp.isfinite(z), z, 0.0)
+    return DepthResult(
+        z=z,
+        p_c=z[:, None] * m4,
+        valid=valid,
+        residual=jnp.where(jnp.isfinite(resid), resid, jnp.inf),
+        iterations=used_ref,
+        candidates=cand,
+        candidate_valid=jnp.all(cand > 0, axis=-1) & input_ok,
+    )
+
+
+def two_triplet_depths(
+    camera: Camera,
+    uv: Array,
+    face: Rectangle,
+    *,
+    method: str = "p3p",
+    iterations: int | None = None,
+    visible: Array | None = None,
+) -> TwoTripletResult:
+    """The paper's procedure of Tables VII-VIII on a rectangular face.
+
+    Depths of vertices (1, 2, 3) from triplet (1, 2, 3) and of (1, 2, 4) from
+    triplet (1, 2, 4), each solved by :func:`depth_from_triplet` (``method``)
+    and disambiguated by the reprojection of the face's remaining vertex.
+    Vertices 1 and 2, estimated twice, are averaged.
+
+    Args: ``uv`` (4, 2) pixels of vertices 1-4; ``face`` the rectangle.
+    ``valid`` requires both triplets valid. ``result.candidates`` (8, 3): four
+    slots of triplet (1, 2, 3), then four of triplet (1, 2, 4).
+    """
+    m4 = ray(camera, uv)
+    m4, _, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
+    input_ok = input_ok & _face_ok(face)
+    uv = jnp.where(jnp.isfinite(uv), uv, 0.0)
+    results = []
+    for triplet in (TRIPLET_123, TRIPLET_124):
+        m3, d3 = m4[np.asarray(triplet)], face.distances(triplet)
+        z_all, good, res, used, _ = _triplet_candidates(
+            jax.lax.stop_gradient(m3), jax.lax.stop_gradient(d3), method, None, iterations
+        )
+        _, reproj = _missing_vertex(camera, m4, uv, z_all, triplet)
+        ok = input_ok & _triplet_well_posed(m3, d3)
+        results.append(_finish(triplet_equations, m3, d3, z_all, good, res, used, reproj, ok, _TRIPLET_PAIRS))
+    r123, r124 = results
+    z12 = 0.5 * (r123.z[:2] + r124.z[:2])
+    z = jnp.concatenate([z12, r123.z[2:3], r124.z[2:3]])
+    valid = r123.valid & r124.valid
+    diff = jnp.abs(r123.z[:2] - r124.z[:2])
+    rel = diff / jnp.where(z12 > 0, z12, 1.0)
+    combined = DepthResult(
+        z=z,
+        p_c=z[:, None] * m4,
+        valid=valid,
+        residual=jnp.maximum(r123.residual, r124.residual),
+        iterations=jnp.maximum(r123.iterations, r124.iterations),
+        candidates=jnp.concatenate([r123.candidates, r124.candidates], axis=0),
+        candidate_valid=jnp.concatenate([r123.candidate_valid, r124.candidate_valid]),
+    )
+    return TwoTripletResult(combined, r123.z, r124.z, diff, rel)

@@ -1,0 +1,131 @@
+"""Known geometric models: rectangles (squares) and cuboids (paper section III).
+
+Vertices are in the object frame, metres. A rectangular face is always listed
+in the paper's label order (vertices 1-4 of Fig. 4): vertex 1 is a corner,
+vertices 2 and 3 are its neighbours along the sides ``a`` and ``b``, and vertex 4
+is opposite vertex 1, so that ``P_4 = P_2 + P_3 - P_1``. Hence in triplet
+(1, 2, 3): ``d12 = a``, ``d13 = b`` and ``d23 = sqrt(a^2 + b^2)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+#: Zero-based indices of the paper's triplets of a rectangular face.
+TRIPLET_123 = (0, 1, 2)
+TRIPLET_124 = (0, 1, 3)
+#: The six vertex pairs of a four-vertex face, in a fixed order.
+FACE_PAIRS = tuple(itertools.combinations(range(4), 2))
+
+
+@dataclasses.dataclass(frozen=True)
+class Rectangle:
+    """A rectangle of sides ``a`` (along x) and ``b`` (along y), metres, centred at
+    the origin of its frame in the plane z = 0. A frozen pytree (``a, b`` traced)."""
+
+    a: Array | float
+    b: Array | float
+
+    def vertices(self) -> Array:
+        """(4, 3) vertices in the paper's label order 1, 2, 3, 4."""
+        a = jnp.asarray(self.a) / 2
+        b = jnp.asarray(self.b) / 2
+        zero = jnp.zeros_like(a)
+        return jnp.stack(
+            [
+                jnp.stack([-a, -b, zero]),
+                jnp.stack([a, -b, zero]),
+                jnp.stack([-a, b, zero]),
+                jnp.stack([a, b, zero]),
+            ]
+        )
+
+    def distances(self, triplet: tuple[int, int, int] = TRIPLET_123) -> Array:
+        """(3,) = (d_ij, d_ik, d_jk) for the zero-based vertex ``triplet`` (i, j, k)."""
+        return triplet_distances(self.vertices(), triplet)
+
+    def pair_distances(self) -> Array:
+        """(6,) distances of :data:`FACE_PAIRS`."""
+        return pair_distances(self.vertices(), FACE_PAIRS)
+
+
+jax.tree_util.register_dataclass(Rectangle, data_fields=["a", "b"], meta_fields=[])
+
+
+def square(side: Array | float = 0.02) -> Rectangle:
+    """A square of side ``side`` metres; the paper's target is ``square(0.02)``."""
+    return Rectangle(side, side)
+
+
+# Cuboid vertex k = i + 2 j + 4 l sits at ((i - 1/2) a, (j - 1/2) b, (l - 1/2) c).
+# Each face: (corner, neighbour, neighbour, opposite) so that v4 = v2 + v3 - v1,
+# and (v2 - v1) x (v3 - v1) is the outward normal.
+_CUBOID_FACES = np.array(
+    [
+        (0, 2, 1, 3),  # z = -c/2, outward -z
+        (4, 5, 6, 7),  # z = +c/2, outward +z
+        (0, 1, 4, 5),  # y = -b/2, outward -y
+        (2, 6, 3, 7),  # y = +b/2, outward +y
+        (0, 4, 2, 6),  # x = -a/2, outward -x
+        (1, 3, 5, 7),  # x = +a/2, outward +x
+    ]
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cuboid:
+    """A cuboid of sides ``a, b, c`` (along x, y, z), metres, centred at its origin."""
+
+    a: Array | float
+    b: Array | float
+    c: Array | float
+
+    def vertices(self) -> Array:
+        """(8, 3) vertices; vertex ``i + 2 j + 4 l`` has coordinates
+        ``((i - 1/2) a, (j - 1/2) b, (l - 1/2) c)``."""
+        sides = jnp.stack([jnp.asarray(self.a), jnp.asarray(self.b), jnp.asarray(self.c)])
+        bits = jnp.asarray([[(k >> n) & 1 for n in range(3)] for k in range(8)], sides.dtype)
+        return (bits - 0.5) * sides[None, :]
+
+    @staticmethod
+    def faces() -> np.ndarray:
+        """(6, 4) vertex indices of the faces, each in the paper's label order."""
+        return _CUBOID_FACES.copy()
+
+    def face_vertices(self, face: int) -> Array:
+        """(4, 3) object-frame vertices of ``face`` in label order."""
+        return self.vertices()[_CUBOID_FACES[face]]
+
+    def face(self, face: int) -> Rectangle:
+        """The rectangle of ``face``: ``a = |v2 - v1|``, ``b = |v3 - v1|``."""
+        v = self.face_vertices(face)
+        return Rectangle(jnp.linalg.norm(v[1] - v[0]), jnp.linalg.norm(v[2] - v[0]))
+
+    def face_normal(self, face: int) -> Array:
+        """(3,) outward unit normal of ``face`` in the object frame."""
+        v = self.face_vertices(face)
+        n = jnp.cross(v[1] - v[0], v[2] - v[0])
+        return n / jnp.linalg.norm(n)
+
+
+jax.tree_util.register_dataclass(Cuboid, data_fields=["a", "b", "c"], meta_fields=[])
+
+
+def triplet_distances(points: Array, triplet: tuple[int, int, int]) -> Array:
+    """(3,) pairwise distances (d_ij, d_ik, d_jk) of ``points[(i, j, k)]``, (n, 3)."""
+    i, j, k = triplet
+    return pair_distances(points, ((i, j), (i, k), (j, k)))
+
+
+def pair_distances(points: Array, pairs) -> Array:
+    """(len(pairs),) distances ``|p_i - p_j|`` of ``points`` (n, 3)."""
+    idx = np.asarray(pairs)
+    diff = points[idx[:, 0]] - points[idx[:, 1]]
+    return jnp.sqrt(jnp.sum(diff * diff, axis=-1))

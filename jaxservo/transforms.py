@@ -1,0 +1,44 @@
+"""Rigid transforms: SO(3) exponential and point transforms.
+
+Naming follows jaxlie: ``R_c_o`` rotates object-frame vectors into the camera
+frame, ``p_c = R_c_o @ p_o + t_c_o``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+def skew(w: Array) -> Array:
+    """(3,) -> (3, 3) cross-product matrix, ``skew(w) @ v = w x v``."""
+    zero = jnp.zeros_like(w[0])
+    return jnp.stack(
+        [
+            jnp.stack([zero, -w[2], w[1]]),
+            jnp.stack([w[2], zero, -w[0]]),
+            jnp.stack([-w[1], w[0], zero]),
+        ]
+    )
+
+
+def so3_exp(w: Array) -> Array:
+    """Rotation vector (3,) [rad] -> rotation matrix (3, 3) (Rodrigues).
+
+    Smooth at ``w = 0`` (Taylor branch with a double ``where``), so gradients are finite.
+    """
+    theta2 = jnp.sum(w * w)
+    small = theta2 < 1e-8
+    theta2_safe = jnp.where(small, 1.0, theta2)
+    theta = jnp.sqrt(theta2_safe)
+    a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
+    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / theta2_safe)
+    K = skew(w)
+    return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+
+
+def transform_points(R_a_b: Array, t_a_b: Array, p_b: Array) -> Array:
+    """Points ``p_b`` (n, 3) in frame b -> frame a: ``R_a_b p_b + t_a_b``."""
+    return p_b @ R_a_b.T + t_a_b[None, :]

@@ -1,0 +1,20 @@
+"""Strict test configuration (equinox style) and a shared JAX compilation cache.
+
+float64 is enabled so both precisions can be tested: float32 tests pass float32
+arrays explicitly and the library keeps their dtype.
+"""
+
+import os
+
+# Entry point: set the XLA CPU flag before JAX starts (DEVELOPERS.md).
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update(
+    "jax_compilation_cache_dir",
+    os.environ.get("JAXSERVO_JAX_CACHE", os.path.expanduser("~/.cache/jaxservo/jax")),
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)

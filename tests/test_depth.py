@@ -1,0 +1,313 @@
+"""The depth solvers: the paper's claims, oracles, bad input, gradients, batching, float32."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
+
+import jaxservo as js
+
+from ._problems import face_solver, project, random_squares, triplet_solver, two_triplet_solver
+
+TABLES = {  # paper Tables I-III / IV-VI: camera-frame points (x, y, z) [m]
+    "I": [(0.8, 0.4, 0.1), (-0.3, -0.5, 0.2), (0.5, -0.2, 0.4)],
+    "II": [(0.3, 0.08, 0.8), (0.4, -0.1, 0.7), (-0.2, 0.3, 0.6)],
+    "III": [(0.03, 0.04, 0.5), (0.04, -0.1, 0.6), (0.0, 0.0, 0.3)],
+}
+EXACT64 = 1e-12  # float64 relative depth error from exact pixels ("zero error")
+PAPER_INTEGER_BOUND = 0.02  # the paper: error below 2 % with integer pixels
+
+
+def _table(name):
+    P = np.asarray(TABLES[name])
+    d = np.linalg.norm(P[[0, 0, 1]] - P[[1, 2, 2]], axis=-1)
+    return P, d
+
+
+@pytest.mark.parametrize("name", list(TABLES))
+def test_tables_real_pixels_zero_error(name):
+    P, d = _table(name)
+    uv = project(P[None])
+    r = triplet_solver(jnp.float64, with_prior=True)(
+        jnp.asarray(uv), jnp.asarray(d[None]), jnp.asarray(P[None, :, 2])
+    )
+    assert bool(r.valid[0])
+    np.testing.assert_allclose(r.z[0], P[:, 2], rtol=EXACT64)
+
+
+@pytest.mark.parametrize("name", list(TABLES))
+def test_tables_integer_pixels_below_two_percent(name):
+    P, d = _table(name)
+    uv = np.round(project(P[None]))
+    r = triplet_solver(jnp.float64)(jnp.asarray(uv), jnp.asarray(d[None]))
+    cands = np.asarray(r.candidates[0])[np.asarray(r.candidate_valid[0])]
+    err = np.abs(cands / P[:, 2] - 1).max(axis=1)
+    assert err.min() < PAPER_INTEGER_BOUND
+
+
+def test_newton_from_naive_start_lands_on_a_negative_root_table_one():
+    P, d = _table("I")
+    uv = project(P[None])
+    r = triplet_solver(jnp.float64, method="newton")(jnp.asarray(uv), jnp.asarray(d[None]))
+    z = np.asarray(r.candidates[0, 0])
+    assert np.any(z < 0)  # the paper's iteration from z0 = 0.5 converges to a root behind the camera
+    g = np.linalg.norm(
+        z[[0, 0, 1], None] * (P / P[:, 2:3])[[0, 0, 1]] - z[[1, 2, 2], None] * (P / P[:, 2:3])[[1, 2, 2]],
+        axis=-1,
+    )
+    np.testing.assert_allclose(g, d, rtol=1e-9)  # ...and it is a genuine root of (17)-(19)
+    assert not bool(r.valid[0])
+    # The closed-form start finds the true root among its candidates.
+    rc = triplet_solver(jnp.float64)(jnp.asarray(uv), jnp.asarray(d[None]))
+    cands = np.asarray(rc.candidates[0])[np.asarray(rc.candidate_valid[0])]
+    assert np.abs(cands / P[:, 2] - 1).max(axis=1).min() < EXACT64
+
+
+def test_newton_from_nearby_start_converges():
+    P, d = _table("II")
+    cam = js.flea3()
+    m = js.ray(cam, jnp.asarray(project(P[None])[0]))
+    z, conv, _, used = js.newton_triplet(jnp.asarray(P[:, 2] * 1.1), m, jnp.asarray(d), 20)
+    assert bool(conv) and 0 < int(used) <= 8
+    np.testing.assert_allclose(z, P[:, 2], rtol=EXACT64)
+
+
+def test_prior_selects_the_tracked_root():
+    P, d = _table("II")
+    uv = jnp.asarray(project(P[None]))
+    r = triplet_solver(jnp.float64)(uv, jnp.asarray(d[None]))
+    cands = np.asarray(r.candidates[0])[np.asarray(r.candidate_valid[0])]
+    assert len(cands) >= 2
+    for c in cands:
+        rp = triplet_solver(jnp.float64, with_prior=True)(
+            uv, jnp.asarray(d[None]), jnp.asarray(c[None] * 1.01)
+        )
+        np.testing.assert_allclose(rp.z[0], c, rtol=1e-12)
+
+
+@pytest.mark.parametrize("dtype,tol_median,tol_max", [(jnp.float64, 1e-13, 1e-10), (jnp.float32, 1e-6, 5e-3)])
+def test_face_exact_pixels(dtype, tol_median, tol_max):
+    P = random_squares(seed=21, n=400)
+    uv = jnp.asarray(project(P), dtype)
+    for f in (face_solver(dtype), face_solver(dtype, "paper")):
+        r = f(uv, jnp.full(len(P), 0.02, dtype))
+        assert r.z.dtype == dtype
+        assert bool(jnp.all(r.valid))
+        err = np.abs(np.asarray(r.z, np.float64) / P[..., 2] - 1)
+        assert np.median(err) < tol_median
+        assert err.max() < tol_max
+
+
+@pytest.mark.parametrize("depth_range", [(0.24, 0.29), (0.59, 0.64)])
+def test_face_rounded_pixels_match_rounding_prediction(depth_range):
+    """RECONSTRUCTION.md: sigma_Z / Z ~ 0.41 Z / (f L) from rounding alone."""
+    P = random_squares(seed=22, n=1500, depth_range=depth_range, max_tilt=0.5)
+    uv = jnp.asarray(np.round(project(P)))
+    r = face_solver(jnp.float64)(uv, jnp.full(len(P), 0.02))
+    assert float(jnp.mean(r.valid)) > 0.99
+    err = (np.asarray(r.z) / P[..., 2] - 1)[np.asarray(r.valid)]
+    rms = np.sqrt(np.mean(err**2))
+    pred = 0.41 * np.mean(depth_range) / (float(js.flea3().fx) * 0.02)
+    assert 0.5 * pred < rms < 1.3 * pred
+    assert np.all(np.isfinite(np.asarray(r.z)))
+
+
+def test_two_triplet_difference_rounded_and_exact():
+    P = random_squares(seed=23, n=800, depth_range=(0.34, 0.39), max_tilt=0.5)
+    uv = project(P)
+    exact = two_triplet_solver(jnp.float64)(jnp.asarray(uv), jnp.full(len(P), 0.02))
+    assert float(jnp.max(exact.relative_difference)) < 1e-9
+    rounded = two_triplet_solver(jnp.float64)(jnp.asarray(np.round(uv)), jnp.full(len(P), 0.02))
+    rel = np.asarray(rounded.relative_difference)
+    assert 1e-4 < np.median(rel) < 0.0122  # non-zero, and typically inside the paper's 1.22 %
+    np.testing.assert_allclose(rounded.result.z[:, :2], 0.5 * (rounded.z_123[:, :2] + rounded.z_124[:, :2]))
+
+
+# ---------------------------------------------------------------------------
+# Bad input: valid = False, finite values, finite gradients.
+
+_UV = np.array([[600.0, 480.0], [700.0, 490.0], [610.0, 580.0], [710.0, 590.0]])
+_BAD_TRIPLETS = {
+    "nan": (_UV[:3].copy().astype(float), [0.02, 0.02, 0.0283]),
+    "inf": (_UV[:3].copy(), [0.02, 0.02, 0.0283]),
+    "coincident": (_UV[[0, 0, 2]], [0.02, 0.02, 0.0283]),
+    "collinear": (np.array([[600.0, 480.0], [650.0, 480.0], [700.0, 480.0]]), [0.02, 0.04, 0.02]),
+    "zero_distance": (_UV[:3], [0.0, 0.02, 0.0283]),
+    "negative_distance": (_UV[:3], [-0.02, 0.02, 0.0283]),
+    "not_a_triangle": (_UV[:3], [0.02, 0.02, 0.05]),
+    "nan_distance": (_UV[:3], [np.nan, 0.02, 0.0283]),
+}
+_BAD_TRIPLETS["nan"][0][1, 0] = np.nan
+_BAD_TRIPLETS["inf"][0][2, 1] = np.inf
+
+
+@pytest.mark.parametrize("case", list(_BAD_TRIPLETS))
+def test_bad_triplet_input(case):
+    uv, d = (jnp.asarray(x, jnp.float64) for x in _BAD_TRIPLETS[case])
+    cam = js.flea3()
+    r = js.depth_from_triplet(cam, uv, d)
+    assert not bool(r.valid)
+    for leaf in jax.tree_util.tree_leaves(r):
+        if jnp.issubdtype(leaf.dtype, jnp.floating) and leaf is not r.residual:
+            assert bool(jnp.all(jnp.isfinite(leaf))), case
+    g_uv, g_d = jax.grad(lambda u, dd: jnp.sum(js.depth_from_triplet(cam, u, dd).z), argnums=(0, 1))(uv, d)
+    assert bool(jnp.all(jnp.isfinite(g_uv))) and bool(jnp.all(jnp.isfinite(g_d)))
+
+
+@pytest.mark.parametrize("case", ["nan", "coincident", "behind_camera", "tiny_side"])
+def test_bad_face_input(case):
+    cam = js.flea3()
+    uv = jnp.asarray(_UV)
+    side = 0.02
+    visible = None
+    if case == "nan":
+        uv = uv.at[3, 0].set(jnp.nan)
+    elif case == "coincident":
+        uv = uv.at[1].set(uv[0])
+    elif case == "behind_camera":
+        # Points behind the camera project to finite pixels; in_view flags them.
+        p_c = jnp.asarray([[0.0, 0.0, -0.3], [0.02, 0.0, -0.3], [0.0, 0.02, -0.3], [0.02, 0.02, -0.3]])
+        uv = js.project(cam, p_c)
+        visible = js.in_view(cam, p_c)
+    elif case == "tiny_side":
+        side = -1.0
+    face = js.square(side)
+    r = js.depth_from_face(cam, uv, face, visible=visible)
+    assert not bool(r.valid)
+    assert bool(jnp.all(jnp.isfinite(r.z))) and bool(jnp.all(jnp.isfinite(r.p_c)))
+    g = jax.grad(lambda u: jnp.sum(js.depth_from_face(cam, u, face, visible=visible).z))(uv)
+    assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_no_real_root_agrees_with_opencv():
+    """Random rays with random (proper) triangles: where OpenCV finds no solution
+    in front of the camera, jaxservo reports invalid, and vice versa."""
+    from jaxservo.baselines import opencv_p3p
+
+    rng = np.random.default_rng(5)
+    n = 400
+    uv = np.c_[rng.uniform(0, 1279, (n, 3, 1)), rng.uniform(0, 1023, (n, 3, 1))]
+    sides = rng.uniform(0.01, 0.2, (n, 3))
+    r = triplet_solver(jnp.float64)(jnp.asarray(uv), jnp.asarray(sides))
+    K = np.asarray(js.flea3().K)
+    none_cv = 0
+    for i in range(n):
+        a, b, c = sides[i]
+        # An object triangle with those sides: d12 = a, d13 = b, d23 = c.
+        x = (a * a + b * b - c * c) / (2 * a)
+        y2 = b * b - x * x
+        if y2 <= 1e-9:
+            continue
+        obj = np.array([[0, 0, 0], [a, 0, 0], [x, np.sqrt(y2), 0]])
+        cv = opencv_p3p(obj, uv[i], K)
+        has_cv = bool(np.any(np.all(cv > 0, axis=1))) if len(cv) else False
+        none_cv += not has_cv
+        assert bool(r.valid[i]) == has_cv, i
+    assert none_cv >= 3  # the no-root case really occurs in this sample (6 with this seed)
+
+
+# ---------------------------------------------------------------------------
+# Gradients through the solution (implicit function theorem) vs finite differences.
+
+
+def _central_fd(f, x, h):
+    x = np.asarray(x, np.float64)
+    out = []
+    for idx in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[idx] = h
+        out.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
+    return np.stack(out, axis=-1).reshape(np.asarray(f(x)).shape + x.shape)
+
+
+GRAD_RTOL = 1e-6
+
+
+def _check_grad(f, x, h):
+    x = jnp.asarray(x, jnp.float64)
+    fd = _central_fd(jax.jit(f), x, h)
+    jf = np.asarray(jax.jit(jax.jacfwd(f))(x))
+    jr = np.asarray(jax.jit(jax.jacrev(f))(x))
+    scale = np.abs(fd).max()
+    np.testing.assert_allclose(jf, fd, atol=GRAD_RTOL * scale)
+    np.testing.assert_allclose(jr, jf, atol=1e-12 * scale)
+
+
+def test_triplet_gradients():
+    cam = js.flea3()
+    P, d = _table("III")
+    uv = jnp.asarray(project(P[None])[0])
+    zp = jnp.asarray(P[:, 2])
+    _check_grad(lambda u: js.depth_from_triplet(cam, u, jnp.asarray(d), z_prior=zp).z, uv, 1e-4)
+    _check_grad(lambda dd: js.depth_from_triplet(cam, uv, dd, z_prior=zp).z, d, 1e-7)
+
+    def of_intrinsics(k):
+        c = js.Camera(k[0], k[1], k[2], k[3])
+        return js.depth_from_triplet(c, uv, jnp.asarray(d), z_prior=zp).z
+
+    _check_grad(of_intrinsics, jnp.stack([cam.fx, cam.fy, cam.cx, cam.cy]), 1e-3)
+
+
+@pytest.mark.parametrize("rounded,seed", [(False, 31), (True, 32)])
+def test_face_gradients(rounded, seed):
+    """The derivative of the returned estimate, where the refinement is stationary
+    (see test_face_refinement_is_stationary for how often it is)."""
+    cam = js.flea3()
+    P = random_squares(seed=seed, n=1, depth_range=(0.3, 0.4), max_tilt=0.6)[0]
+    uv = project(P[None])[0]
+    uv = jnp.asarray(np.round(uv) if rounded else uv)
+    # This pose is strongly non-linear (a 1e-2 px step changes the slope by 10 %): small steps.
+    _check_grad(lambda u: js.depth_from_face(cam, u, js.square()).z, uv, 1e-6)
+    _check_grad(
+        lambda a: js.depth_from_face(cam, uv, js.Rectangle(a[0], a[1])).z, jnp.array([0.02, 0.02]), 1e-10
+    )
+
+    def of_focal(f):
+        return js.depth_from_face(js.Camera(f[0], f[0], cam.cx, cam.cy), uv, js.square()).z
+
+    _check_grad(of_focal, jnp.array([cam.fx]), 1e-5)
+
+
+def test_face_refinement_is_stationary():
+    """With rounded pixels the least-squares face problem keeps a residual and
+    Gauss-Newton converges slowly in narrow valleys; the implicit derivative is
+    exact only at a stationary point. Measure how often the default refinement
+    gets there."""
+    from jaxservo.depth import face_gradient
+
+    cam = js.flea3()
+    P = random_squares(seed=33, n=600, depth_range=(0.2, 0.7), max_tilt=0.8)
+    uv = jnp.asarray(np.round(project(P)))
+    r = face_solver(jnp.float64)(uv, jnp.full(len(P), 0.02))
+    m = jax.vmap(lambda u: js.ray(cam, u))(uv)
+    g = jax.vmap(lambda z, mm: face_gradient(z, (mm, js.square().pair_distances())))(r.z, m)
+    stationary = np.abs(np.asarray(g)).max(axis=1) < 1e-12
+    assert stationary.mean() > 0.97
+
+
+# ---------------------------------------------------------------------------
+# Batch shapes: vmapped solves equal per-problem solves (property test).
+
+_P_BATCH = random_squares(seed=41, n=64)
+_UV_BATCH = np.round(project(_P_BATCH))
+
+
+@settings(max_examples=5, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
+@given(shape=st.lists(st.integers(1, 3), min_size=0, max_size=2), offset=st.integers(0, 40))
+def test_batch_shapes(shape, offset):
+    cam = js.flea3()
+    n = int(np.prod(shape)) if shape else 1
+    uv = jnp.asarray(_UV_BATCH[offset : offset + n]).reshape(tuple(shape) + (4, 2))
+    f = lambda u: js.depth_from_face(cam, u, js.square())
+    for _ in shape:
+        f = jax.vmap(f)
+    r = jax.jit(f)(uv)
+    assert r.z.shape == tuple(shape) + (4,)
+    assert r.p_c.shape == tuple(shape) + (4, 3)
+    assert r.valid.shape == tuple(shape)
+    flat = face_solver(jnp.float64)(uv.reshape(-1, 4, 2), jnp.full(n, 0.02))
+    # Batched and single programs fuse differently; ill-conditioned poses amplify the ulps.
+    np.testing.assert_allclose(np.asarray(r.z).reshape(-1, 4), flat.z, rtol=1e-9)
+    np.testing.assert_array_equal(np.asarray(r.valid).reshape(-1), flat.valid)
