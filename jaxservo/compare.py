@@ -52,9 +52,16 @@ class CompareConfig:
         require(self.poses > 0, p + "poses", "a positive integer", self.poses)
         lo, hi = self.depth_range
         require(0 < lo <= hi, p + "depth_range", "0 < min <= max (metres)", list(self.depth_range))
-        require(0 <= self.max_tilt_deg < 90, p + "max_tilt_deg", "an angle in [0, 90) degrees", self.max_tilt_deg)
+        require(
+            0 <= self.max_tilt_deg < 90, p + "max_tilt_deg", "an angle in [0, 90) degrees", self.max_tilt_deg
+        )
         require(self.side > 0, p + "side", "a positive side length in metres", self.side)
-        require(self.wrong_root_threshold > 0, p + "wrong_root_threshold", "a positive fraction", self.wrong_root_threshold)
+        require(
+            self.wrong_root_threshold > 0,
+            p + "wrong_root_threshold",
+            "a positive fraction",
+            self.wrong_root_threshold,
+        )
 
 
 def _summary(z_est: np.ndarray, ok: np.ndarray, z_true: np.ndarray, thr: float, seconds: float) -> dict:
@@ -88,8 +95,12 @@ def compare_with_opencv(cfg: CompareConfig, progress: Callable[[str], None] | No
     cam: Camera = flea3(dt)
     face = square(jnp.asarray(cfg.side, dt))
     p_c, ok = sample_face_points(
-        jax.random.PRNGKey(cfg.seed), int(cfg.poses * 1.5) + 16, cam, face,
-        depth_range=cfg.depth_range, max_tilt=math.radians(cfg.max_tilt_deg),
+        jax.random.PRNGKey(cfg.seed),
+        int(cfg.poses * 1.5) + 16,
+        cam,
+        face,
+        depth_range=cfg.depth_range,
+        max_tilt=math.radians(cfg.max_tilt_deg),
     )
     p_c = np.asarray(p_c, np.float64)[np.asarray(ok)][: cfg.poses]
     z_true = p_c[..., 2]
@@ -108,9 +119,15 @@ def compare_with_opencv(cfg: CompareConfig, progress: Callable[[str], None] | No
         z123 = np.asarray(two.z_123, np.float64)
         # valid of the combined result needs both triplets; triplet (1, 2, 3) alone:
         v123 = np.asarray(two.result.candidate_valid[:, :4].any(axis=1))
-        rows["jaxservo P3P triplet (1,2,3)"] = _summary(z123, v123, z_true[:, :3], cfg.wrong_root_threshold, s)
+        rows["jaxservo P3P triplet (1,2,3)"] = _summary(
+            z123, v123, z_true[:, :3], cfg.wrong_root_threshold, s
+        )
         rows["jaxservo two-triplet (paper)"] = _summary(
-            np.asarray(two.result.z, np.float64), np.asarray(two.result.valid), z_true, cfg.wrong_root_threshold, s
+            np.asarray(two.result.z, np.float64),
+            np.asarray(two.result.valid),
+            z_true,
+            cfg.wrong_root_threshold,
+            s,
         )
         ref, s = _time(f_face, uv_j)
         rows["jaxservo face refine"] = _summary(

@@ -86,7 +86,9 @@ def from_dict(cls, data: dict | None, *, prefix: str = ""):
     names = {f.name for f in dataclasses.fields(cls)}
     for key in data:
         if key not in names:
-            raise ConfigError(prefix + str(key), "one of the fields " + ", ".join(sorted(names)), "unknown field")
+            raise ConfigError(
+                prefix + str(key), "one of the fields " + ", ".join(sorted(names)), "unknown field"
+            )
     kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
     cfg = cls(**kwargs)
     if hasattr(cfg, "check"):

@@ -78,13 +78,22 @@ class DepthTablesConfig:
     def check(self, prefix: str = "") -> None:
         p = prefix
         require(self.focal_px > 0, p + "focal_px", "a positive focal length in pixels", self.focal_px)
-        require(self.width > 0 and self.height > 0, p + "width", "a positive image size", (self.width, self.height))
+        require(
+            self.width > 0 and self.height > 0,
+            p + "width",
+            "a positive image size",
+            (self.width, self.height),
+        )
         require(self.side > 0, p + "side", "a positive side length in metres", self.side)
-        require(len(self.depth_ranges) > 0, p + "depth_ranges", "at least one [min, max] range", self.depth_ranges)
+        require(
+            len(self.depth_ranges) > 0, p + "depth_ranges", "at least one [min, max] range", self.depth_ranges
+        )
         for i, (lo, hi) in enumerate(self.depth_ranges):
             require(0 < lo <= hi, f"{p}depth_ranges[{i}]", "0 < min <= max (metres)", [lo, hi])
         require(self.poses_per_range > 0, p + "poses_per_range", "a positive integer", self.poses_per_range)
-        require(0 <= self.max_tilt_deg < 90, p + "max_tilt_deg", "an angle in [0, 90) degrees", self.max_tilt_deg)
+        require(
+            0 <= self.max_tilt_deg < 90, p + "max_tilt_deg", "an angle in [0, 90) degrees", self.max_tilt_deg
+        )
         require(self.noise_px >= 0, p + "noise_px", "a non-negative pixel noise", self.noise_px)
         require(self.newton_start > 0, p + "newton_start", "a positive depth in metres", self.newton_start)
         require(self.chunk > 0, p + "chunk", "a positive integer", self.chunk)
@@ -200,7 +209,9 @@ def tables_seven_eight(cfg: DepthTablesConfig, progress: Callable[[str], None] |
             if progress:
                 done = min((c + 1) * cfg.chunk, cfg.poses_per_range)
                 rate = done / (time.perf_counter() - t0)
-                progress(f"range {e + 1}/{len(cfg.depth_ranges)} [{lo}, {hi}] m: {done}/{cfg.poses_per_range} poses, {rate:,.0f}/s")
+                progress(
+                    f"range {e + 1}/{len(cfg.depth_ranges)} [{lo}, {hi}] m: {done}/{cfg.poses_per_range} poses, {rate:,.0f}/s"
+                )
         a = {k: np.concatenate(v)[: cfg.poses_per_range] for k, v in acc.items()}
         ok = a["ok"]
         z = a["z"][ok]

@@ -1,0 +1,109 @@
+"""The public API, the README example, the command line and the study configs."""
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxservo
+from jaxservo import config as cfgmod
+from jaxservo.cli import main
+from jaxservo.compare import CompareConfig, compare_with_opencv
+from jaxservo.paper import DepthTablesConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_public_api():
+    assert len(jaxservo.__all__) == len(set(jaxservo.__all__))
+    for name in jaxservo.__all__:
+        assert hasattr(jaxservo, name), name
+    assert not any(n.startswith("_") for n in jaxservo.__all__)
+
+
+def test_readme_example_runs():
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks
+    ns: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), ns)
+    assert bool(ns["res"].valid)
+    np.testing.assert_allclose(ns["res"].z, ns["p_c"][:, 2], rtol=0.02)
+    assert ns["dz_duv"].shape == (4, 4, 2)
+
+
+def test_readme_commands_are_those_ci_runs():
+    readme = (ROOT / "README.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "pip install -e '.[test]'" in readme and "pip install -q -e '.[test]'" in ci
+    assert ".venv/bin/python -m pytest" in readme and ".venv/bin/python -m pytest" in ci
+    assert ".venv/bin/jaxservo depth-tables" in readme
+
+
+def test_depth_tables_command(tmp_path, capsys):
+    out = tmp_path / "dt"
+    rc = main(["depth-tables", "--config", str(ROOT / "configs/depth_tables_quick.yaml"), "--out", str(out)])
+    assert rc == 0
+    assert str(out) in capsys.readouterr().out
+    res = json.loads((out / "results.json").read_text())
+    assert (out / "config.yaml").exists() and (out / "tables.txt").exists()
+    assert res["config"]["poses_per_range"] == 512
+    t = res["results"]["tables_1_6"]
+    for name in ("I", "II", "III"):
+        assert max(t[name]["real"]["error"]) < 1e-12  # "zero error" with real pixels
+        assert max(t[name]["integer"]["error"]) < 0.02  # below 2 % with integer pixels
+    assert min(t["I"]["real"]["newton_from_start"]["z"]) < 0  # paper's Newton from 0.5: wrong root
+    for ex in res["results"]["tables_7_8"]["experiments"]:
+        assert ex["refine"]["valid_rate"] > 0.99
+        pred = ex["rounding_prediction_rms"]
+        assert 0.5 * pred < ex["refine"]["depth_error"]["rms"] < 1.3 * pred
+
+
+@pytest.mark.parametrize(
+    "yaml_text,field",
+    [
+        ("poses_per_range: 0\n", "poses_per_range"),
+        ("side: -0.02\n", "side"),
+        ("bogus: 1\n", "bogus"),
+        ("dtype: float16\n", "dtype"),
+        ("depth_ranges: [[0.5, 0.3]]\n", "depth_ranges[0]"),
+        ("rounding: 3\n", "rounding"),
+    ],
+)
+def test_bad_config_names_the_field(tmp_path, capsys, yaml_text, field):
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml_text)
+    with pytest.raises(cfgmod.ConfigError) as e:
+        cfgmod.load(DepthTablesConfig, p)
+    assert e.value.field == field
+    assert main(["depth-tables", "--config", str(p), "--out", str(tmp_path / "o")]) == 2
+    assert f"'{field}'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["depth_tables.yaml", "depth_tables_quick.yaml", "compare_opencv.yaml"])
+def test_shipped_configs_load(name):
+    cls = CompareConfig if name.startswith("compare") else DepthTablesConfig
+    cfg = cfgmod.load(cls, ROOT / "configs" / name)
+    assert cfgmod.from_dict(cls, cfgmod.to_dict(cfg)) == cfg
+
+
+def test_default_config_file_equals_built_in_default():
+    assert cfgmod.load(DepthTablesConfig, ROOT / "configs/depth_tables.yaml") == DepthTablesConfig()
+
+
+def test_against_opencv_small():
+    """Section 6 of the issue at small size: same poses, jaxservo vs OpenCV."""
+    res = compare_with_opencv(CompareConfig(poses=300))["results"]
+    exact, rounded = res["exact"], res["rounded"]
+    ours, cv = exact["jaxservo P3P triplet (1,2,3)"], exact["cv2.solveP3P P3P (1,2,3)"]
+    assert ours["failure_rate"] == 0 and ours["wrong_root_rate"] == 0
+    assert ours["worst_error"] <= max(cv["worst_error"], 1e-12)  # equal or better accuracy
+    assert exact["jaxservo face refine"]["worst_error"] < 1e-10
+    # Rounded pixels: the triplet solvers see the same problems and pick the same roots.
+    a, b = rounded["jaxservo P3P triplet (1,2,3)"], rounded["cv2.solveP3P P3P (1,2,3)"]
+    assert a["wrong_root_rate"] <= b["wrong_root_rate"]
+    np.testing.assert_allclose(a["median_error"], b["median_error"], rtol=1e-6)
+    # The four-point refinement beats the three-point solution with rounding.
+    assert rounded["jaxservo face refine"]["median_error"] < a["median_error"]
