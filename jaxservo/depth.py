@@ -25,7 +25,7 @@ import numpy as np
 from jaxservo._linalg import safe_norm, solve_small
 from jaxservo.camera import Camera, project, ray
 from jaxservo.geometry import FACE_PAIRS, TRIPLET_123, TRIPLET_124, Rectangle
-from jaxservo.p3p import p3p_candidates
+from jaxservo.p3p import p3p_candidates_scalar
 
 Array = jax.Array
 
@@ -114,9 +114,21 @@ def _implicit_root_jvp(F, primals, tangents):
 
 
 def _pair_diffs(z: Array, m: Array, pairs) -> Array:
+    """(len(pairs), 3) differences ``z_i m_i - z_j m_j`` (static slices, no gathers)."""
     p = z[:, None] * m
-    idx = np.asarray(pairs)
-    return p[idx[:, 0]] - p[idx[:, 1]]
+    return jnp.stack([p[i] - p[j] for i, j in pairs])
+
+
+def _scalar_pair_stats(z, rows, d):
+    """Scalar-form (17)-(19) at ``z``: ``g_ij``, ``|p_i - p_j|`` and ``|p_i| + |p_j|``."""
+    p = [tuple(z[i] * rows[i][k] for k in range(3)) for i in range(3)]
+    norms = [jnp.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]) for q in p]
+    out = []
+    for n, (i, j) in enumerate(_TRIPLET_PAIRS):
+        dd = [p[i][k] - p[j][k] for k in range(3)]
+        sq = dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]
+        out.append((sq - d[n] * d[n], jnp.sqrt(sq), norms[i] + norms[j]))
+    return out
 
 
 def triplet_equations(z: Array, theta) -> Array:
@@ -154,47 +166,54 @@ def _newton_step(z, rows, d2, tiny):
     return dz, ok
 
 
-def newton_triplet(z0: Array, m: Array, d: Array, iterations: int):
-    """The paper's iterative solution: Newton on (17)-(19) from ``z0`` (3,).
-
-    Runs a fixed number of ``iterations`` (unrolled up to 8). Converged means
-    ``|g_ij| <= 64 eps (|p_i| + |p_j| + d_ij)^2`` for all three equations (about
-    a few ulps of distance). Returns ``(z (3,), converged (), residual () [m],
-    iterations_used ())``, where ``iterations_used`` counts steps that still
-    moved the depths by more than a few ulps.
-    """
-    tiny = jnp.finfo(m.dtype).tiny
-    eps = jnp.finfo(m.dtype).eps
-    rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
+def _newton_scalar(zs, rows, d, iterations: int):
+    """:func:`newton_triplet` on scalars: ``zs`` 3 depths, ``rows`` 3 ray 3-tuples,
+    ``d`` 3 distances. Returns ``(zs, converged, residual, used)``, all scalars."""
+    dtype = jnp.result_type(rows[0][0])
+    tiny = jnp.finfo(dtype).tiny
+    eps = jnp.finfo(dtype).eps
     d2 = [d[n] * d[n] for n in range(3)]
 
     def body(_, carry):
-        z, used = carry
-        zs = [z[i] for i in range(3)]
+        zs, used = carry
         dz, ok = _newton_step(zs, rows, d2, tiny)
         z_new = [zs[i] + dz[i] for i in range(3)]
         step = ok & jnp.isfinite(z_new[0] + z_new[1] + z_new[2])
         moved = jnp.abs(dz[0]) + jnp.abs(dz[1]) + jnp.abs(dz[2]) > 16 * eps * (
             jnp.abs(zs[0]) + jnp.abs(zs[1]) + jnp.abs(zs[2])
         )
-        z = jnp.stack([jnp.where(step, z_new[i], zs[i]) for i in range(3)])
-        return z, used + (step & moved).astype(jnp.int32)
+        zs = tuple(jnp.where(step, z_new[i], zs[i]) for i in range(3))
+        return zs, used + (step & moved).astype(jnp.int32)
 
-    carry = (z0, jnp.zeros((), jnp.int32))
+    carry = (tuple(zs), jnp.zeros((), jnp.int32))
     if iterations <= 8:
         for it in range(iterations):
             carry = body(it, carry)
     else:
         carry = jax.lax.fori_loop(0, iterations, body, carry)
-    z, used = carry
-    p = z[:, None] * m
-    sizes = safe_norm(p, axis=-1)
-    g = triplet_equations(z, (m, d))
-    idx = np.asarray(_TRIPLET_PAIRS)
-    scale = sizes[idx[:, 0]] + sizes[idx[:, 1]] + d
-    converged = jnp.all(jnp.abs(g) <= 64 * eps * scale * scale) & jnp.all(jnp.isfinite(z))
-    res = jnp.max(jnp.abs(g) / (2 * jnp.maximum(d, tiny)))
-    return z, converged, res, used
+    zs, used = carry
+    converged = jnp.isfinite(zs[0] + zs[1] + zs[2])
+    res = jnp.zeros((), dtype)
+    for n, (g, dist, size) in enumerate(_scalar_pair_stats(zs, rows, d)):
+        scale = size + d[n]
+        converged = converged & (jnp.abs(g) <= 64 * eps * scale * scale)
+        res = jnp.maximum(res, jnp.abs(dist - d[n]))
+    return zs, converged, res, used
+
+
+def newton_triplet(z0: Array, m: Array, d: Array, iterations: int):
+    """The paper's iterative solution: Newton on (17)-(19) from ``z0`` (3,).
+
+    Runs a fixed number of ``iterations`` (unrolled up to 8). Converged means
+    ``|g_ij| <= 64 eps (|p_i| + |p_j| + d_ij)^2`` for all three equations (about
+    a few ulps of distance). Returns ``(z (3,), converged (), residual (),
+    iterations_used ())``: ``residual`` is ``max | |p_i - p_j| - d_ij |`` [m];
+    ``iterations_used`` counts steps that still moved the depths by more than a
+    few ulps.
+    """
+    rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
+    zs, conv, res, used = _newton_scalar([z0[0], z0[1], z0[2]], rows, [d[0], d[1], d[2]], iterations)
+    return jnp.stack(zs), conv, res, used
 
 
 # --------------------------------------------------------------------------
@@ -237,40 +256,80 @@ def _triplet_well_posed(m: Array, d: Array) -> Array:
 # The triplet solver.
 
 
-def _triplet_candidates(m, d, method, z0, iterations):
+def _triplet_candidates_scalar(m, d, method, z0, iterations):
+    """Polished candidates as lists over slots of scalars (see :func:`_triplet_candidates`)."""
+    rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
+    ds = [d[0], d[1], d[2]]
     if method == "p3p":
-        starts, start_ok = p3p_candidates(m, d)
+        starts, start_ok = p3p_candidates_scalar(rows, ds)
         iterations = NEWTON_ITERATIONS if iterations is None else iterations
     elif method == "newton":
         z0 = jnp.full((3,), 0.5, m.dtype) if z0 is None else jnp.asarray(z0, m.dtype)
-        starts, start_ok = z0[None, :], jnp.ones((1,), bool)
+        starts, start_ok = [(z0[0], z0[1], z0[2])], [jnp.ones((), bool)]
         iterations = NAIVE_ITERATIONS if iterations is None else iterations
     else:
         raise ValueError(f"method must be 'p3p' or 'newton', got {method!r}")
-    z, conv, res, used = jax.vmap(lambda s: newton_triplet(s, m, d, iterations))(starts)
-    good = start_ok & conv & jnp.all(z > 0, axis=-1)
-    return z, good, res, used, starts
+    zs, good, res, used = [], [], [], []
+    for s0, ok0 in zip(starts, start_ok, strict=True):
+        z, conv, r, u = _newton_scalar(s0, rows, ds, iterations)
+        zs.append(z)
+        good.append(ok0 & conv & (z[0] > 0) & (z[1] > 0) & (z[2] > 0))
+        res.append(r)
+        used.append(u)
+    return zs, good, res, used, starts
 
 
-def _finish(F, m, d, z_all, good, res, used, score, input_ok, pairs):
-    """Pick the lowest-``score`` good candidate, attach IFT gradients, sanitize."""
-    score = jnp.where(good, score, jnp.inf)
-    any_good = jnp.any(good)
-    k = jnp.where(any_good, jnp.argmin(score), jnp.argmin(res))
+def _triplet_candidates(m, d, method, z0, iterations):
+    """Newton-polished candidates of a triplet, stacked: ``z`` (K, 3), ``good``
+    (K,) (converged, positive), ``res`` (K,) [m], ``used`` (K,), ``starts`` (K, 3)."""
+    zs, good, res, used, starts = _triplet_candidates_scalar(m, d, method, z0, iterations)
+    stack3 = lambda lst: jnp.stack([jnp.stack(z) for z in lst])  # noqa: E731
+    return stack3(zs), jnp.stack(good), jnp.stack(res), jnp.stack(used), stack3(starts)
+
+
+def _argmin_onehot(score: Array) -> Array:
+    """One-hot (K,) of the first minimum of ``score`` (K,), by a chain of selects:
+    ``argmin`` lowers to a variadic reduction, which is slow under ``vmap`` on CPU."""
+    K = score.shape[0]
+    best, idx = score[0], jnp.zeros((), jnp.int32)
+    for k in range(1, K):
+        take = score[k] < best
+        best = jnp.where(take, score[k], best)
+        idx = jnp.where(take, k, idx)
+    return jnp.arange(K) == idx
+
+
+def _select(onehot, values):
+    """``values[k]`` for the one-hot ``k``, by a chain of selects over a Python list."""
+    out = values[-1]
+    for k in range(len(values) - 2, -1, -1):
+        out = jax.tree_util.tree_map(lambda a, b, k=k: jnp.where(onehot[k], a, b), values[k], out)
+    return out
+
+
+def _finish(F, m, d, zs, good, res, used, score, input_ok):
+    """Pick the lowest-``score`` good candidate (lists over slots of scalars),
+    attach IFT gradients, sanitize."""
+    K = len(zs)
+    any_good = good[0]
+    for g in good[1:]:
+        any_good = any_good | g
+    score = [jnp.where(any_good, jnp.where(good[k], score[k], jnp.inf), res[k]) for k in range(K)]
+    onehot = _argmin_onehot(jnp.stack(score))
     valid = any_good & input_ok
-    onehot = jnp.arange(z_all.shape[0]) == k
-    z_star = jax.lax.stop_gradient(jnp.sum(jnp.where(onehot[:, None], z_all, 0.0), axis=0))
+    z_star = jax.lax.stop_gradient(jnp.stack(_select(onehot, zs)))
     z = implicit_root(F, z_star, (m, d), valid.astype(m.dtype))
     z = jnp.where(jnp.isfinite(z), z, 0.0)
-    residual = jnp.max(jnp.abs(distance_residual(jax.lax.stop_gradient(z), m, d, pairs)))
+    residual = _select(onehot, res)
+    z_all = jnp.stack([jnp.stack(zk) for zk in zs])
     return DepthResult(
         z=z,
         p_c=z[:, None] * m,
         valid=valid,
         residual=jnp.where(jnp.isfinite(residual), residual, jnp.inf),
-        iterations=jnp.sum(jnp.where(onehot, used, 0)),
+        iterations=_select(onehot, used),
         candidates=jnp.where(jnp.isfinite(z_all), z_all, 0.0),
-        candidate_valid=good & input_ok,
+        candidate_valid=jnp.stack(good) & input_ok,
     )
 
 
@@ -288,12 +347,13 @@ def triplet_from_rays(
     m, d, input_ok = _sanitize_rays(m, d, visible)
     input_ok = input_ok & _triplet_well_posed(m, d)
     m_s, d_s = jax.lax.stop_gradient(m), jax.lax.stop_gradient(d)
-    z_all, good, res, used, _ = _triplet_candidates(m_s, d_s, method, z0, iterations)
+    zs, good, res, used, _ = _triplet_candidates_scalar(m_s, d_s, method, z0, iterations)
     if z_prior is None:
         score = res
     else:
-        score = jnp.sum(jnp.abs(z_all - jax.lax.stop_gradient(z_prior)[None, :]), axis=-1)
-    return _finish(triplet_equations, m, d, z_all, good, res, used, score, input_ok, _TRIPLET_PAIRS)
+        zp = jax.lax.stop_gradient(z_prior)
+        score = [sum(jnp.abs(z[i] - zp[i]) for i in range(3)) for z in zs]
+    return _finish(triplet_equations, m, d, zs, good, res, used, score, input_ok)
 
 
 def depth_from_triplet(
@@ -568,12 +628,14 @@ def two_triplet_depths(
     results = []
     for triplet in (TRIPLET_123, TRIPLET_124):
         m3, d3 = m4[np.asarray(triplet)], face.distances(triplet)
-        z_all, good, res, used, _ = _triplet_candidates(
+        zs, good, res, used, _ = _triplet_candidates_scalar(
             jax.lax.stop_gradient(m3), jax.lax.stop_gradient(d3), method, None, iterations
         )
+        z_all = jnp.stack([jnp.stack(z) for z in zs])
         _, reproj = _missing_vertex(camera, m4, uv, z_all, triplet)
         ok = input_ok & _triplet_well_posed(m3, d3)
-        results.append(_finish(triplet_equations, m3, d3, z_all, good, res, used, reproj, ok, _TRIPLET_PAIRS))
+        score = [reproj[k] for k in range(len(zs))]
+        results.append(_finish(triplet_equations, m3, d3, zs, good, res, used, score, ok))
     r123, r124 = results
     z12 = 0.5 * (r123.z[:2] + r124.z[:2])
     z = jnp.concatenate([z12, r123.z[2:3], r124.z[2:3]])

@@ -161,8 +161,17 @@ def p3p_candidates(m: Array, d: Array) -> tuple[Array, Array]:
       finite everywhere; ``mask`` (4,): the slot holds a real candidate with all
       depths positive. Not polished; accuracy is that of the closed form.
     """
-    tiny = jnp.finfo(m.dtype).tiny
     rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
+    cands, oks = p3p_candidates_scalar(rows, [d[0], d[1], d[2]])
+    return jnp.stack([jnp.stack(zc) for zc in cands]), jnp.stack(oks)
+
+
+def p3p_candidates_scalar(rows, d):
+    """:func:`p3p_candidates` on scalars: ``rows`` 3 tuples of 3 ray components,
+    ``d`` 3 distances. Returns a list of 4 candidate depth 3-tuples and a list
+    of 4 masks; every value is a scalar, so that under ``vmap`` all arithmetic
+    is element-wise over the batch."""
+    tiny = jnp.finfo(jnp.result_type(rows[0][0])).tiny
     ys, norms = zip(*(_normalized(r, tiny) for r in rows), strict=True)
     b12, b13, b23 = _dot(ys[0], ys[1]), _dot(ys[0], ys[2]), _dot(ys[1], ys[2])
     scale = jnp.maximum(jnp.maximum(jnp.abs(d[0]), jnp.abs(d[1])), jnp.abs(d[2]))
@@ -224,7 +233,11 @@ def p3p_candidates(m: Array, d: Array) -> tuple[Array, Array]:
             c = jnp.where(r[0] + r[1] + r[2] >= 0, c, -c) * scale
             cands.append(tuple(c * r[i] / jnp.maximum(norms[i], tiny) for i in range(3)))
 
-    z = jnp.stack([jnp.stack(zc) for zc in cands])
     any_root = gmasks[0] | gmasks[1] | gmasks[2]
-    ok = jnp.all(jnp.isfinite(z), axis=-1) & jnp.all(z > 0, axis=-1) & any_root
-    return jnp.where(jnp.isfinite(z), z, 0.0), ok
+    oks = []
+    for zc in cands:
+        ok = any_root
+        for v in zc:
+            ok = ok & jnp.isfinite(v) & (v > 0)
+        oks.append(ok)
+    return [tuple(jnp.where(jnp.isfinite(v), v, 0.0) for v in zc) for zc in cands], oks
