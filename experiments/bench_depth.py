@@ -11,7 +11,7 @@ truth, for both, on the same problems.
   python experiments/bench_depth.py [--out results/bench_depth.json] [--sizes 1,1000,100000,1000000]
 
 XLA_FLAGS defaults to --xla_cpu_use_fusion_emitters=false (set before JAX
-starts); run with XLA_FLAGS=" " to measure without it.
+starts); run with XLA_FLAGS=--xla_cpu_use_fusion_emitters=true to measure without it.
 """
 
 from __future__ import annotations

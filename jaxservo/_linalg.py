@@ -56,35 +56,8 @@ def solve_small(A: Array, b: Array, *, rtol: float | None = None) -> tuple[Array
     return jnp.where(ok, x, jnp.zeros_like(x)), ok
 
 
-def det3(A: Array) -> Array:
-    """Determinant of a (3, 3) matrix, as the triple product of its columns."""
-    return jnp.dot(A[:, 0], jnp.cross(A[:, 1], A[:, 2]))
-
-
 def safe_norm(x: Array, axis: int = -1, keepdims: bool = False) -> Array:
     """Euclidean norm with a finite gradient at zero."""
     sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
-def sym_eig2(K: Array) -> tuple[Array, Array]:
-    """Eigen-decomposition of a symmetric (2, 2) matrix: ``(kappa (2,), U (2, 2))``
-    with ``K = U diag(kappa) U^T``, eigenvectors in the columns, ``kappa[0] >= kappa[1]``."""
-    p, q, r = K[0, 0], K[1, 1], 0.5 * (K[0, 1] + K[1, 0])
-    mean = 0.5 * (p + q)
-    h = jnp.sqrt(0.25 * (p - q) ** 2 + r * r)
-    theta = 0.5 * jnp.arctan2(2 * r, p - q)
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    U = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
-    return jnp.stack([mean + h, mean - h]), U
-
-
-def null_vector3(A: Array) -> Array:
-    """A unit vector spanning the null space of a rank-2 (3, 3) matrix: the
-    largest cross product of two of its rows."""
-    c = jnp.stack([jnp.cross(A[0], A[1]), jnp.cross(A[0], A[2]), jnp.cross(A[1], A[2])])
-    n2 = jnp.sum(c * c, axis=-1)
-    best = c[jnp.argmax(n2)]
-    nrm = jnp.sqrt(jnp.max(n2))
-    return best / jnp.where(nrm > 0, nrm, 1.0)

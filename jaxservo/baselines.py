@@ -13,10 +13,6 @@ import numpy as np
 P3P_FLAGS = {"P3P": cv2.SOLVEPNP_P3P, "AP3P": cv2.SOLVEPNP_AP3P}
 
 
-def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
 def opencv_p3p(p_o: np.ndarray, uv: np.ndarray, K: np.ndarray, flag: str = "P3P") -> np.ndarray:
     """All solutions of ``cv2.solveP3P``: depths (k, 3) of the three object points
     ``p_o`` (3, 3) [m] seen at pixels ``uv`` (3, 2); k = 0 when it fails."""
