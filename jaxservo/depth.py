@@ -50,7 +50,9 @@ class DepthResult(NamedTuple):
       residual: () max over point pairs of ``| |p_i - p_j| - d_ij |`` [m].
       iterations: () int32, iterations taken by the chosen candidate.
       candidates: (K, n) candidate depths [m].
-      candidate_valid: (K,) bool, candidate converged with positive depths.
+      candidate_valid: (K,) bool; triplets: the candidate converged to an exact
+        root with positive depths; faces: the candidate (possibly an unpolished
+        closed-form start, when rounded pixels leave no exact root) has positive depths.
     """
 
     z: Array
@@ -195,8 +197,9 @@ def _newton_scalar(zs, rows, d, iterations: int):
     converged = jnp.isfinite(zs[0] + zs[1] + zs[2])
     res = jnp.zeros((), dtype)
     for n, (g, dist, size) in enumerate(_scalar_pair_stats(zs, rows, d)):
-        scale = size + d[n]
-        converged = converged & (jnp.abs(g) <= 64 * eps * scale * scale)
+        # |g| = | |p_i - p_j| - d | (|p_i - p_j| + d): a distance error of at most
+        # 32 eps (|p_i| + |p_j| + d), the rounding floor of the difference form.
+        converged = converged & (jnp.abs(g) <= 64 * eps * d[n] * (size + d[n]))
         res = jnp.maximum(res, jnp.abs(dist - d[n]))
     return zs, converged, res, used
 
@@ -205,8 +208,9 @@ def newton_triplet(z0: Array, m: Array, d: Array, iterations: int):
     """The paper's iterative solution: Newton on (17)-(19) from ``z0`` (3,).
 
     Runs a fixed number of ``iterations`` (unrolled up to 8). Converged means
-    ``|g_ij| <= 64 eps (|p_i| + |p_j| + d_ij)^2`` for all three equations (about
-    a few ulps of distance). Returns ``(z (3,), converged (), residual (),
+    ``|g_ij| <= 64 eps d_ij (|p_i| + |p_j| + d_ij)`` for all three equations, a
+    distance error of at most ``32 eps (|p_i| + |p_j| + d_ij)`` (float32, a 2 cm
+    side at 0.5 m: 4 um). Returns ``(z (3,), converged (), residual (),
     iterations_used ())``: ``residual`` is ``max | |p_i - p_j| - d_ij |`` [m];
     ``iterations_used`` counts steps that still moved the depths by more than a
     few ulps.
@@ -229,8 +233,17 @@ def _sanitize_rays(m: Array, d: Array, visible: Array | None):
         ok = ok & jnp.all(visible)
     default_m = jnp.concatenate([jnp.eye(n, 2, dtype=m.dtype) * 0.1, jnp.ones((n, 1), m.dtype)], axis=-1)
     m = jnp.where(jnp.isfinite(m), m, default_m)
+    d = jnp.asarray(d).astype(m.dtype)
     d = jnp.where(jnp.isfinite(d) & (d > 0), d, jnp.ones_like(d))
     return m, d, ok
+
+
+def _rays_from_pixels(camera: Camera, uv: Array):
+    """Rays of ``uv`` (n, 2) with non-finite pixels replaced *before* normalizing, so
+    that no derivative (pixels or intrinsics) meets a NaN. Returns (m, uv, finite)."""
+    finite = jnp.all(jnp.isfinite(uv))
+    uv = jnp.where(jnp.isfinite(uv), uv, jnp.zeros_like(uv))
+    return ray(camera, uv), uv, finite
 
 
 def _triplet_well_posed(m: Array, d: Array) -> Array:
@@ -314,7 +327,17 @@ def _finish(F, m, d, zs, good, res, used, score, input_ok):
     any_good = good[0]
     for g in good[1:]:
         any_good = any_good | g
-    score = [jnp.where(any_good, jnp.where(good[k], score[k], jnp.inf), res[k]) for k in range(K)]
+    # A good slot always beats a bad one, even if its score is not finite (an inf or
+    # NaN prior, a missing vertex behind the camera): map those to the largest float.
+    big = jnp.finfo(m.dtype).max
+    score = [
+        jnp.where(
+            any_good,
+            jnp.where(good[k], jnp.nan_to_num(score[k], nan=big, posinf=big, neginf=big), jnp.inf),
+            res[k],
+        )
+        for k in range(K)
+    ]
     onehot = _argmin_onehot(jnp.stack(score))
     valid = any_good & input_ok
     z_star = jax.lax.stop_gradient(jnp.stack(_select(onehot, zs)))
@@ -390,8 +413,10 @@ def depth_from_triplet(
       well-posed input and an exact root (residual within a few ulps) with all
       depths positive was found.
     """
+    m, _, finite = _rays_from_pixels(camera, uv)
+    visible = finite if visible is None else finite & jnp.all(visible)
     return triplet_from_rays(
-        ray(camera, uv), d, z_prior=z_prior, method=method, z0=z0, iterations=iterations, visible=visible
+        m, d, z_prior=z_prior, method=method, z0=z0, iterations=iterations, visible=visible
     )
 
 
@@ -507,15 +532,14 @@ def _best_triplet_seed(camera, m4, uv4, face, triplet):
     one (rounded pixels), the raw closed-form candidates are used."""
     idx = np.asarray(triplet)
     missing = next(i for i in range(4) if i not in triplet)
-    m3, d3 = m4[idx], face.distances(triplet)
+    m3, d3, _ = _sanitize_rays(m4[idx], face.distances(triplet), None)
     z_all, good, _, _, starts = _triplet_candidates(m3, d3, "p3p", None, None)
     seeds = jnp.where(good[:, None], z_all, starts)
     p_missing, reproj = _missing_vertex(camera, m4, uv4, seeds, triplet)
     usable = jnp.all(seeds > 0, axis=-1) & jnp.isfinite(reproj)
     # Exact roots first, then the fourth-vertex reprojection.
     score = jnp.where(usable, reproj + jnp.where(good, 0.0, 1e6), jnp.inf)
-    k = jnp.argmin(score)
-    onehot = jnp.arange(seeds.shape[0]) == k
+    onehot = _argmin_onehot(score)
     full = jnp.zeros((seeds.shape[0], 4), m4.dtype).at[:, idx].set(seeds).at[:, missing].set(p_missing[:, 2])
     best = jnp.sum(jnp.where(onehot[:, None], full, 0.0), axis=0)
     return best, jnp.any(usable), _triplet_well_posed(m3, d3), full
@@ -571,11 +595,9 @@ def depth_from_face(
         return two_triplet_depths(camera, uv, face, visible=visible).result
     if method != "refine":
         raise ValueError(f"method must be 'refine' or 'paper', got {method!r}")
-    m4 = ray(camera, uv)
-    d6 = face.pair_distances()
-    m4, d6, input_ok = _sanitize_rays(m4, d6, visible)
-    input_ok = input_ok & _face_ok(face)
-    uv = jnp.where(jnp.isfinite(uv), uv, 0.0)
+    m4, uv, finite = _rays_from_pixels(camera, uv)
+    m4, d6, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
+    input_ok = input_ok & finite & _face_ok(face)
     m4_s, d6_s = jax.lax.stop_gradient(m4), jax.lax.stop_gradient(d6)
     seed, seed_ok, well_posed, cand = _face_seed(camera, m4_s, jax.lax.stop_gradient(uv), face)
     input_ok = input_ok & well_posed
@@ -621,13 +643,12 @@ def two_triplet_depths(
     ``valid`` requires both triplets valid. ``result.candidates`` (8, 3): four
     slots of triplet (1, 2, 3), then four of triplet (1, 2, 4).
     """
-    m4 = ray(camera, uv)
+    m4, uv, finite = _rays_from_pixels(camera, uv)
     m4, _, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
-    input_ok = input_ok & _face_ok(face)
-    uv = jnp.where(jnp.isfinite(uv), uv, 0.0)
+    input_ok = input_ok & finite & _face_ok(face)
     results = []
     for triplet in (TRIPLET_123, TRIPLET_124):
-        m3, d3 = m4[np.asarray(triplet)], face.distances(triplet)
+        m3, d3, _ = _sanitize_rays(m4[np.asarray(triplet)], face.distances(triplet), None)
         zs, good, res, used, _ = _triplet_candidates_scalar(
             jax.lax.stop_gradient(m3), jax.lax.stop_gradient(d3), method, None, iterations
         )

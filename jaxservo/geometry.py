@@ -128,4 +128,6 @@ def pair_distances(points: Array, pairs) -> Array:
     """(len(pairs),) distances ``|p_i - p_j|`` of ``points`` (n, 3)."""
     idx = np.asarray(pairs)
     diff = points[idx[:, 0]] - points[idx[:, 1]]
-    return jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+    sq = jnp.sum(diff * diff, axis=-1)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)  # finite gradient at 0

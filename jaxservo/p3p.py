@@ -32,9 +32,6 @@ import jax.numpy as jnp
 
 Array = jax.Array
 
-#: Number of candidate slots returned by :func:`p3p_candidates`.
-N_CANDIDATES = 4
-
 
 # 3-vectors are tuples of scalars; symmetric 3x3 matrices are tuples of rows.
 def _dot(a, b):
@@ -157,9 +154,12 @@ def p3p_candidates(m: Array, d: Array) -> tuple[Array, Array]:
       d: (3,) distances ``(d12, d13, d23)`` [m].
 
     Returns:
-      ``z`` (4, 3): candidate depths along the optical axis (``p_i = z_i m_i``),
-      finite everywhere; ``mask`` (4,): the slot holds a real candidate with all
-      depths positive. Not polished; accuracy is that of the closed form.
+      ``z`` (4, 3): candidate scales ``z_i`` with ``p_i = z_i m_i`` (the depths
+      along the optical axis when ``m_z = 1``), finite everywhere; ``mask`` (4,):
+      the slot's values are finite and positive. Not polished and not checked:
+      where the system has fewer real roots, some slots are only approximate
+      (e.g. the nearest real point when rounding made a root pair complex), so
+      polish and test the residual (:func:`jaxservo.depth.newton_triplet`).
     """
     rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
     cands, oks = p3p_candidates_scalar(rows, [d[0], d[1], d[2]])

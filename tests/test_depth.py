@@ -122,7 +122,10 @@ def test_two_triplet_difference_rounded_and_exact():
     rounded = two_triplet_solver(jnp.float64)(jnp.asarray(np.round(uv)), jnp.full(len(P), 0.02))
     rel = np.asarray(rounded.relative_difference)
     assert 1e-4 < np.median(rel) < 0.0122  # non-zero, and typically inside the paper's 1.22 %
-    np.testing.assert_allclose(rounded.result.z[:, :2], 0.5 * (rounded.z_123[:, :2] + rounded.z_124[:, :2]))
+    # Each triplet on its own picks the true root (errors of rounding size, not of a wrong root).
+    z = P[..., 2]
+    assert np.abs(np.asarray(rounded.z_123) / z[:, :3] - 1).max() < 0.05
+    assert np.abs(np.asarray(rounded.z_124) / z[:, [0, 1, 3]] - 1).max() < 0.05
 
 
 # ---------------------------------------------------------------------------
@@ -133,7 +136,8 @@ _BAD_TRIPLETS = {
     "nan": (_UV[:3].copy().astype(float), [0.02, 0.02, 0.0283]),
     "inf": (_UV[:3].copy(), [0.02, 0.02, 0.0283]),
     "coincident": (_UV[[0, 0, 2]], [0.02, 0.02, 0.0283]),
-    "collinear": (np.array([[600.0, 480.0], [650.0, 480.0], [700.0, 480.0]]), [0.02, 0.04, 0.02]),
+    # A proper triangle seen along coplanar rays: only the ray test can reject it.
+    "collinear": (np.array([[600.0, 480.0], [650.0, 480.0], [700.0, 480.0]]), [0.02, 0.02, 0.0283]),
     "zero_distance": (_UV[:3], [0.0, 0.02, 0.0283]),
     "negative_distance": (_UV[:3], [-0.02, 0.02, 0.0283]),
     "not_a_triangle": (_UV[:3], [0.02, 0.02, 0.05]),
@@ -156,7 +160,7 @@ def test_bad_triplet_input(case):
     assert bool(jnp.all(jnp.isfinite(g_uv))) and bool(jnp.all(jnp.isfinite(g_d)))
 
 
-@pytest.mark.parametrize("case", ["nan", "coincident", "behind_camera", "tiny_side"])
+@pytest.mark.parametrize("case", ["nan", "coincident", "behind_camera", "negative_side", "zero_side"])
 def test_bad_face_input(case):
     cam = js.flea3()
     uv = jnp.asarray(_UV)
@@ -171,14 +175,45 @@ def test_bad_face_input(case):
         p_c = jnp.asarray([[0.0, 0.0, -0.3], [0.02, 0.0, -0.3], [0.0, 0.02, -0.3], [0.02, 0.02, -0.3]])
         uv = js.project(cam, p_c)
         visible = js.in_view(cam, p_c)
-    elif case == "tiny_side":
+    elif case == "negative_side":
         side = -1.0
-    face = js.square(side)
-    r = js.depth_from_face(cam, uv, face, visible=visible)
-    assert not bool(r.valid)
-    assert bool(jnp.all(jnp.isfinite(r.z))) and bool(jnp.all(jnp.isfinite(r.p_c)))
-    g = jax.grad(lambda u: jnp.sum(js.depth_from_face(cam, u, face, visible=visible).z))(uv)
-    assert bool(jnp.all(jnp.isfinite(g)))
+    elif case == "zero_side":
+        side = 0.0
+    for method in ("refine", "paper"):
+        r = js.depth_from_face(cam, uv, js.square(side), visible=visible, method=method)
+        assert not bool(r.valid)
+        assert bool(jnp.all(jnp.isfinite(r.z))) and bool(jnp.all(jnp.isfinite(r.p_c)))
+
+        def total(u, s, k):
+            c = js.Camera(k[0], k[1], k[2], k[3])
+            return jnp.sum(js.depth_from_face(c, u, js.square(s), visible=visible, method=method).z)
+
+        grads = jax.grad(total, argnums=(0, 1, 2))(uv, jnp.asarray(side), cam.K[[0, 1, 0, 1], [0, 1, 2, 2]])
+        for g in grads:
+            assert bool(jnp.all(jnp.isfinite(g))), (case, method)
+
+
+@pytest.mark.parametrize("prior", [np.inf, np.nan])
+def test_non_finite_prior_still_picks_a_good_root(prior):
+    P, d = _table("II")
+    uv = jnp.asarray(project(P[None])[0])
+    r = js.depth_from_triplet(js.flea3(), uv, jnp.asarray(d), z_prior=jnp.full(3, prior))
+    good = np.asarray(r.candidates)[np.asarray(r.candidate_valid)]
+    assert bool(r.valid)
+    assert np.any(np.all(np.isclose(good, np.asarray(r.z), rtol=1e-12), axis=1))
+
+
+def test_float32_in_stays_float32_under_x64():
+    """Python-float sides and float64 distances do not promote a float32 problem."""
+    cam = js.flea3(jnp.float32)
+    P = random_squares(seed=24, n=1)[0]
+    uv = jnp.asarray(project(P[None])[0], jnp.float32)
+    tri = js.depth_from_triplet(cam, uv[:3], np.asarray(js.square(0.02).distances(), np.float64))
+    assert tri.z.dtype == jnp.float32 and bool(tri.valid)
+    for method in ("refine", "paper"):
+        face = js.depth_from_face(cam, uv, js.square(0.02), method=method)
+        assert face.z.dtype == jnp.float32 and bool(face.valid)
+        np.testing.assert_allclose(face.z, P[:, 2], rtol=5e-3)
 
 
 def test_no_real_root_agrees_with_opencv():

@@ -1,4 +1,5 @@
-"""The closed-form P3P candidates against OpenCV's solvers (independent oracle)."""
+"""P3P candidates against OpenCV's solvers (independent oracle): the polished
+candidate set of depth_from_triplet, and the closed form before polishing."""
 
 import jax.numpy as jnp
 import numpy as np
