@@ -346,3 +346,15 @@ def test_batch_shapes(shape, offset):
     # Batched and single programs fuse differently; ill-conditioned poses amplify the ulps.
     np.testing.assert_allclose(np.asarray(r.z).reshape(-1, 4), flat.z, rtol=1e-9)
     np.testing.assert_array_equal(np.asarray(r.valid).reshape(-1), flat.valid)
+
+
+@pytest.mark.timeout(300)
+def test_largest_shipped_batch_runs():
+    """The benchmark's largest batch (1e6 triplets) compiles and runs, without hanging."""
+    P = random_squares(seed=42, n=1000)
+    uv = np.tile(project(P)[:, :3], (1000, 1, 1))
+    d = np.tile(np.asarray(js.square().distances()), (len(uv), 1))
+    r = triplet_solver(jnp.float32)(jnp.asarray(uv, jnp.float32), jnp.asarray(d, jnp.float32))
+    assert r.z.shape == (1_000_000, 3)
+    assert float(jnp.mean(r.valid)) == 1.0
+    assert bool(jnp.all(jnp.isfinite(r.z)))
