@@ -442,10 +442,13 @@ def face_gradient(z: Array, theta) -> Array:
 
 
 def refine_face(z0: Array, m: Array, d6: Array, iterations: int = FACE_ITERATIONS):
-    """Levenberg-Marquardt on all six pairwise distances of a four-vertex face.
+    """Least squares on all six pairwise distances of a four-vertex face:
+    ``iterations`` Levenberg-Marquardt steps, then :data:`NEWTON_POLISH` exact
+    Newton steps on the gradient (full Hessian), each kept only if it helps.
 
     Args: ``z0`` (4,) start [m], ``m`` (4, 3) rays, ``d6`` (6,) distances of
-    :data:`jaxservo.geometry.FACE_PAIRS`. Returns ``(z (4,), iterations_used ())``.
+    :data:`jaxservo.geometry.FACE_PAIRS`. Returns ``(z (4,), iterations_used ())``
+    (accepted Levenberg-Marquardt steps that moved the depths).
     """
     pairs = np.asarray(FACE_PAIRS)
 
