@@ -41,13 +41,36 @@ from jaxservo.geometry import (
     square,
     triplet_distances,
 )
+from jaxservo.ibvs import (
+    DEPTH_RULES,
+    Controller,
+    ControllerState,
+    Gain,
+    constant_gain,
+    estimated_interaction,
+    ibvs_controller,
+    interaction_matrix,
+    pinv,
+    saturate,
+)
 from jaxservo.p3p import p3p_candidates
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
-from jaxservo.transforms import so3_exp, transform_points
+from jaxservo.transforms import se3_exp, so3_exp, transform_points
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "DEPTH_RULES",
+    "Controller",
+    "ControllerState",
+    "Gain",
+    "constant_gain",
+    "estimated_interaction",
+    "ibvs_controller",
+    "interaction_matrix",
+    "pinv",
+    "saturate",
+    "se3_exp",
     "Camera",
     "Cuboid",
     "DepthResult",

@@ -42,3 +42,21 @@ def so3_exp(w: Array) -> Array:
 def transform_points(R_a_b: Array, t_a_b: Array, p_b: Array) -> Array:
     """Points ``p_b`` (n, 3) in frame b -> frame a: ``R_a_b p_b + t_a_b``."""
     return p_b @ R_a_b.T + t_a_b[None, :]
+
+
+def se3_exp(xi: Array) -> tuple[Array, Array]:
+    """Exact SE(3) exponential of a twist ``xi = (v, w)`` (6,) -> ``(R (3, 3), t (3,))``.
+
+    ``t = V(w) v`` with ``V = I + (1 - cos th) / th^2 K + (th - sin th) / th^3 K^2``;
+    smooth at ``w = 0`` (Taylor branch with a double ``where``).
+    """
+    v, w = xi[:3], xi[3:]
+    theta2 = jnp.sum(w * w)
+    small = theta2 < 1e-8
+    t2 = jnp.where(small, 1.0, theta2)
+    th = jnp.sqrt(t2)
+    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(th)) / t2)
+    c = jnp.where(small, 1.0 / 6.0 - theta2 / 120.0, (th - jnp.sin(th)) / (t2 * th))
+    K = skew(w)
+    V = jnp.eye(3, dtype=xi.dtype) + b * K + c * (K @ K)
+    return so3_exp(w), V @ v

@@ -1,0 +1,136 @@
+"""A batched free-flying camera: the kinematic IBVS simulator (cf. ViSP's
+``vpSimulatorCamera``), rolled out with ``lax.scan``.
+
+The camera pose ``T_w_c`` is integrated with the exact SE(3) exponential of the
+commanded camera-frame twist: ``T_w_c <- T_w_c exp(v_c dt)``. Each step projects
+the target's four vertices, optionally rounds the pixels and adds noise,
+estimates the depths with :func:`jaxservo.depth_from_face`, builds ``L_hat``
+under a depth rule and computes the twist.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxservo.camera import Camera, normalize, project, quantize
+from jaxservo.depth import depth_from_face
+from jaxservo.geometry import Rectangle
+from jaxservo.ibvs import Gain, estimated_interaction, ibvs_controller
+from jaxservo.transforms import se3_exp, transform_points
+
+Array = jax.Array
+
+
+class Episode(NamedTuple):
+    """One episode (a pytree; batch it with ``vmap``).
+
+    Attributes:
+      R_w_c, t_w_c: initial camera pose in the world (3, 3), (3,) [m].
+      R_w_o, t_w_o: target pose in the world.
+      uv_star: (4, 2) desired pixels of the vertices.
+      z_star: (4,) desired depths [m].
+      rule: () int, index into :data:`jaxservo.ibvs.DEPTH_RULES`.
+      gain: the vision gain.
+      noise_px: () Gaussian pixel noise [px].
+      rounding: () bool, round pixels to integers.
+      z_const: () depth of the ``constant`` rule [m].
+    """
+
+    R_w_c: Array
+    t_w_c: Array
+    R_w_o: Array
+    t_w_o: Array
+    uv_star: Array
+    z_star: Array
+    rule: Array
+    gain: Gain
+    noise_px: Array
+    rounding: Array
+    z_const: Array
+
+
+class History(NamedTuple):
+    """Per-step records (T leading), masked after convergence (``active``)."""
+
+    uv: Array  # (T, 4, 2) measured pixels
+    error: Array  # (T,) squared feature error |e|^2 (normalized coordinates)
+    v: Array  # (T, 6) commanded twist (camera frame)
+    z_est: Array  # (T, 4) depth estimates [m]
+    z_true: Array  # (T, 4) true depths [m]
+    z_valid: Array  # (T,) the depth solver's valid flag
+    R_w_c: Array  # (T, 3, 3)
+    t_w_c: Array  # (T, 3)
+    active: Array  # (T,) bool, before convergence
+
+
+class Rollout(NamedTuple):
+    history: History
+    converged: Array  # () bool
+    converged_step: Array  # () int32, first step with |e|^2 < threshold (steps if never)
+
+
+def rollout(
+    camera: Camera,
+    face: Rectangle,
+    episode: Episode,
+    key: Array,
+    *,
+    steps: int,
+    dt: float,
+    threshold: float = 1e-10,
+    continuity_rate: float | None = None,
+) -> Rollout:
+    """Roll out one IBVS episode of ``steps`` steps of ``dt`` seconds.
+
+    Stops (freezes the pose, zeroes the twist) from the first step whose squared
+    feature error is below ``threshold``. Where the depth solver is not valid,
+    the desired depths are used.
+    """
+    ctrl = ibvs_controller(episode.gain, continuity_rate=continuity_rate)
+    p_o = face.vertices()
+    xy_star = normalize(camera, episode.uv_star)
+
+    def measure(R_w_c, t_w_c, k):
+        p_w = transform_points(episode.R_w_o, episode.t_w_o, p_o)
+        p_c = (p_w - t_w_c[None, :]) @ R_w_c  # R_c_w = R_w_c^T
+        uv = project(camera, p_c)
+        uv = jnp.where(episode.rounding, quantize(uv), uv)
+        uv = uv + episode.noise_px * jax.random.normal(k, uv.shape, uv.dtype)
+        est = depth_from_face(camera, uv, face)
+        z_est = jnp.where(est.valid, est.z, episode.z_star)
+        xy = normalize(camera, uv)
+        e = (xy - xy_star).reshape(-1)
+        L_hat = estimated_interaction(
+            episode.rule,
+            xy,
+            xy_star,
+            z_true=p_c[:, 2],
+            z_est=z_est,
+            z_star=episode.z_star,
+            z_const=episode.z_const,
+        )
+        return uv, e, L_hat, z_est, p_c[:, 2], est.valid
+
+    k0, key = jax.random.split(key)
+    _, e0, L0, *_ = measure(episode.R_w_c, episode.t_w_c, k0)
+    state0 = ctrl.init(L0, e0)
+
+    def body(carry, k):
+        R_w_c, t_w_c, state, done = carry
+        uv, e, L_hat, z_est, z_true, z_valid = measure(R_w_c, t_w_c, k)
+        err = jnp.sum(e * e)
+        done = done | (err < threshold)
+        v, state = ctrl.step(L_hat, e, state, dt)
+        v = jnp.where(done, jnp.zeros_like(v), v)
+        dR, dt_ = se3_exp(v * dt)
+        R_new, t_new = R_w_c @ dR, t_w_c + R_w_c @ dt_
+        rec = History(uv, err, v, z_est, z_true, z_valid, R_w_c, t_w_c, ~done)
+        return (R_new, t_new, state, done), rec
+
+    init = (episode.R_w_c, episode.t_w_c, state0, jnp.zeros((), bool))
+    (_, _, _, done), hist = jax.lax.scan(body, init, jax.random.split(key, steps))
+    first = jnp.where(done, jnp.sum(hist.active.astype(jnp.int32)), steps)
+    return Rollout(hist, done, first)

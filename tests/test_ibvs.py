@@ -1,0 +1,180 @@
+"""IBVS law and the free-flying camera: closed-form facts and oracles."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxservo as js
+from jaxservo import ibvs
+from jaxservo.sim_camera import Episode, rollout
+from jaxservo.transforms import se3_exp, so3_exp, transform_points
+
+
+def test_interaction_matrix_matches_jacfwd_of_projection():
+    """ds/dt = L v for a static point seen by a camera moving with twist v."""
+    rng = np.random.default_rng(0)
+    p_c = jnp.asarray(np.c_[rng.normal(size=(4, 2)) * 0.1, rng.uniform(0.3, 1.0, 4)])
+
+    def features(xi):
+        R, t = se3_exp(xi)  # T_c(0)_c(1): the camera after moving by xi
+        p_new = (p_c - t[None, :]) @ R  # the points in the moved camera frame
+        return (p_new[:, :2] / p_new[:, 2:3]).reshape(-1)
+
+    J = jax.jacfwd(features)(jnp.zeros(6))
+    L = ibvs.interaction_matrix(p_c[:, :2] / p_c[:, 2:3], p_c[:, 2])
+    np.testing.assert_allclose(L, J, atol=1e-12)
+
+
+def test_se3_exp_against_matrix_exponential():
+    import scipy.linalg
+
+    xi = jnp.array([0.1, -0.2, 0.3, 0.4, -0.1, 0.25])
+    R, t = se3_exp(xi)
+    from jaxservo.transforms import skew
+
+    M = np.zeros((4, 4))
+    M[:3, :3] = np.asarray(skew(xi[3:]))
+    M[:3, 3] = np.asarray(xi[:3])
+    T = scipy.linalg.expm(M)
+    np.testing.assert_allclose(R, T[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(t, T[:3, 3], atol=1e-12)
+    R0, t0 = se3_exp(jnp.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(R0, np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(t0, [0.1, 0.2, 0.3], atol=1e-15)
+
+
+@pytest.mark.parametrize("damping", [0.0, 0.1])
+def test_pinv_against_numpy(damping):
+    rng = np.random.default_rng(1)
+    L = rng.normal(size=(8, 6))
+    P = ibvs.pinv(jnp.asarray(L), damping=damping)
+    if damping == 0:
+        np.testing.assert_allclose(P, np.linalg.pinv(L), atol=1e-12)
+    else:
+        np.testing.assert_allclose(P, np.linalg.solve(L.T @ L + damping**2 * np.eye(6), L.T), atol=1e-12)
+    # Rank-deficient: the dropped direction gets no gain.
+    L2 = L.copy()
+    L2[:, 5] = L2[:, 4]
+    np.testing.assert_allclose(ibvs.pinv(jnp.asarray(L2)), np.linalg.pinv(L2, rcond=1e-6), atol=1e-9)
+
+
+def test_adaptive_gain():
+    g = ibvs.Gain(4.0, 0.4, 30.0)
+    np.testing.assert_allclose(g(jnp.asarray(0.0)), 4.0)
+    np.testing.assert_allclose(g(jnp.asarray(1e3)), 0.4)
+    slope = jax.grad(g)(jnp.asarray(0.0))
+    np.testing.assert_allclose(slope, -30.0)
+    np.testing.assert_allclose(ibvs.constant_gain(0.5)(jnp.asarray(3.0)), 0.5)
+
+
+def test_saturation_scales_uniformly():
+    v = jnp.array([2.0, 0.5, 0.0, 0.0, 0.0, 0.1])
+    s = ibvs.saturate(v)
+    np.testing.assert_allclose(s, v / 2.0)
+    w = jnp.array([0.1, 0.0, 0.0, 0.0, 3.0, 0.0])
+    np.testing.assert_allclose(ibvs.saturate(w), w / (3.0 / (np.pi / 2)))
+    small = jnp.array([0.1, 0.0, 0.0, 0.0, 0.2, 0.0])
+    np.testing.assert_allclose(ibvs.saturate(small), small)
+
+
+def test_depth_rules():
+    xy = jnp.array([[0.1, 0.0], [0.0, 0.1], [-0.1, 0.0]])
+    xs = jnp.array([[0.05, 0.0], [0.0, 0.05], [-0.05, 0.0]])
+    zt, ze, zs = jnp.full(3, 0.5), jnp.full(3, 0.6), jnp.full(3, 0.4)
+    L = ibvs.interaction_matrix
+    expect = {
+        "true": L(xy, zt),
+        "current": L(xy, ze),
+        "desired": L(xs, zs),
+        "paper": L(xy, 0.5 * (zs + ze)),
+        "mean": 0.5 * (L(xy, ze) + L(xs, zs)),
+        "constant": L(xy, jnp.full(3, 0.7)),
+    }
+    for name, want in expect.items():
+        got = ibvs.estimated_interaction(name, xy, xs, z_true=zt, z_est=ze, z_star=zs, z_const=0.7)
+        np.testing.assert_allclose(got, want, atol=1e-15)
+    with pytest.raises(ValueError, match="depth rule"):
+        ibvs.rule_index("median")
+
+
+def test_continuity_term_starts_from_zero():
+    L = jnp.asarray(np.random.default_rng(2).normal(size=(8, 6)))
+    e = jnp.asarray(np.random.default_rng(3).normal(size=8)) * 0.01
+    ctrl = ibvs.ibvs_controller(ibvs.constant_gain(0.5), continuity_rate=5.0)
+    state = ctrl.init(L, e)
+    v, state = ctrl.step(L, e, state, 0.01)
+    np.testing.assert_allclose(v, 0.0, atol=1e-15)
+    plain = ibvs.ibvs_controller(ibvs.constant_gain(0.5))
+    v_plain, _ = plain.step(L, e, plain.init(L, e), 0.01)
+    np.testing.assert_allclose(v_plain, -0.5 * np.linalg.pinv(np.asarray(L)) @ np.asarray(e), atol=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# The free-flying camera.
+
+CAM = js.flea3()
+FACE = js.square(0.02)
+DT = 0.01
+
+
+def _episode(rule, *, rounding=False, noise=0.0, dx=0.01, rz=0.1, gain=0.5, z=0.35):
+    """Target at the world origin; desired camera 0.35 m in front, fronto-parallel."""
+    R_w_o, t_w_o = jnp.eye(3), jnp.zeros(3)
+    # Desired camera: looking along world +z at the target from z = -0.35.
+    R_w_cs, t_w_cs = jnp.eye(3), jnp.array([0.0, 0.0, -z])
+    p_cs = transform_points(R_w_cs.T, -R_w_cs.T @ t_w_cs, FACE.vertices())
+    R_w_c = so3_exp(jnp.array([0.0, 0.0, rz]))
+    t_w_c = t_w_cs + jnp.array([dx, -dx, -0.02])
+    return Episode(
+        R_w_c=R_w_c,
+        t_w_c=t_w_c,
+        R_w_o=R_w_o,
+        t_w_o=t_w_o,
+        uv_star=js.project(CAM, p_cs),
+        z_star=p_cs[:, 2],
+        rule=ibvs.rule_index(rule),
+        gain=ibvs.constant_gain(gain),
+        noise_px=jnp.asarray(noise),
+        rounding=jnp.asarray(rounding),
+        z_const=jnp.asarray(z),
+    )
+
+
+@functools.cache
+def _batched(steps):
+    return jax.jit(jax.vmap(lambda ep, k: rollout(CAM, FACE, ep, k, steps=steps, dt=DT, threshold=1e-12)))
+
+
+def _run(episodes, steps=400):
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *episodes)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(episodes))
+    return _batched(steps)(batch, keys)
+
+
+def test_small_displacement_decays_at_the_gain_rate():
+    gain = 0.5
+    r = _run([_episode("true", dx=0.002, rz=0.01, gain=gain)])
+    err = np.asarray(r.history.error[0])
+    # |e|^2 decays as exp(-2 lambda t) for exact L; per step (1 - lambda dt)^2 to first order.
+    ratio = err[51:151] / err[50:150]
+    np.testing.assert_allclose(ratio, np.exp(-2 * gain * DT), rtol=2e-3)
+
+
+def test_estimated_depth_without_noise_matches_true_depth_and_rounding_is_bounded():
+    eps = [_episode("true"), _episode("current"), _episode("current", rounding=True), _episode("paper")]
+    r = _run(eps, steps=1500)
+    h = r.history
+    # Noise-free estimates are exact, so "current" runs as "true" does.
+    np.testing.assert_allclose(h.t_w_c[1], h.t_w_c[0], atol=1e-9)
+    np.testing.assert_allclose(h.z_est[1], h.z_true[1], rtol=1e-9)
+    err = np.asarray(h.error)
+    for i in (0, 1, 3):  # exp(-2 lambda t) over 15 s at lambda = 0.5: about 3e-7
+        assert err[i, -1] < 1e-6 * err[i, 0]
+    # Rounding: the error settles at the rounding level (half a pixel per coordinate).
+    final = float(h.error[2][-1])
+    bound = 8 * (0.5 / float(CAM.fx)) ** 2  # 8 coordinates, each off by at most 0.5 px
+    assert final <= bound
+    assert np.all(np.isfinite(np.asarray(h.v)))
