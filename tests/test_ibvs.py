@@ -178,3 +178,54 @@ def test_estimated_depth_without_noise_matches_true_depth_and_rounding_is_bounde
     bound = 8 * (0.5 / float(CAM.fx)) ** 2  # 8 coordinates, each off by at most 0.5 px
     assert final <= bound
     assert np.all(np.isfinite(np.asarray(h.v)))
+
+
+@pytest.mark.parametrize("rule", ["current", "paper", "desired", "mean"])
+def test_rotation_by_pi_about_the_optical_axis(rule):
+    """Chaumette's classic case. Centred square, current features s = -s*, so
+    e = 2 s = -2 s*, all depths Z. Since L(s, Z) (0, 0, Z, 0, 0, 0) = s and L has
+    full rank, pinv(L(s)) s = (0, 0, Z, 0, 0, 0):
+    - current (and the paper's rule, whose depth is also Z): v = -2 lam Z e_z,
+      a pure retreat along the optical axis, no rotation;
+    - desired: v = +2 lam Z e_z, a pure advance;
+    - mean: the v_z and w_z columns of (L(s) + L(s*)) / 2 cancel and L_hat^T e = 0,
+      so v = 0: the camera does not move at all."""
+    Z, lam = 0.35, 0.5
+    p_star = FACE.vertices() + jnp.array([0.0, 0.0, Z])[None, :]
+    xs = p_star[:, :2] / Z
+    xy = -xs
+    zz = jnp.full(4, Z)
+    L_hat = ibvs.estimated_interaction(rule, xy, xs, z_true=zz, z_est=zz, z_star=zz, z_const=Z)
+    e = (xy - xs).reshape(-1)
+    ctrl = ibvs.ibvs_controller(ibvs.constant_gain(lam))
+    v, _ = ctrl.step(L_hat, e, ctrl.init(L_hat, e), DT)
+    expect = {
+        "current": [0, 0, -2 * lam * Z, 0, 0, 0],
+        "paper": [0, 0, -2 * lam * Z, 0, 0, 0],
+        "desired": [0, 0, 2 * lam * Z, 0, 0, 0],
+        "mean": [0, 0, 0, 0, 0, 0],
+    }[rule]
+    np.testing.assert_allclose(v, expect, atol=1e-10)  # rank-deficient for "mean": roundoff ~1e-11
+
+
+def test_batch_over_rules_gains_and_noise():
+    """One compiled rollout, vmapped over depth rules, gains and noise levels."""
+    eps = [
+        _episode("desired", gain=0.8),
+        _episode("mean", gain=0.3),
+        _episode("constant", noise=0.3),
+        _episode("current", rounding=True, noise=0.2),
+    ]
+    r = _run(eps, steps=400)
+    assert r.history.uv.shape == (4, 400, 4, 2)
+    assert r.history.R_w_c.shape == (4, 400, 3, 3)
+    err = np.asarray(r.history.error)
+    assert np.all(np.isfinite(err))
+    assert np.all(err[:, -1] < err[:, 0])  # every setting reduces the error
+    # Converged steps are masked: once inactive, the pose stays and the twist is zero.
+    for i in range(4):
+        act = np.asarray(r.history.active[i])
+        if not act.all():
+            k = int(np.argmin(act))
+            assert int(r.converged_step[i]) == k
+            np.testing.assert_array_equal(np.asarray(r.history.v[i, k:]), 0.0)
