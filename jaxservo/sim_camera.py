@@ -66,6 +66,44 @@ class History(NamedTuple):
     active: Array  # (T,) bool, before convergence
 
 
+class ServoSettings(NamedTuple):
+    """Loop settings of :func:`rollout` (static: they shape the compiled program).
+
+    Attributes:
+      dt: time step [s].
+      threshold: stop when the squared feature error ``sum(e^2)`` falls below it.
+      rcond: relative singular-value threshold of the pseudo-inverse.
+      v_max, w_max: twist saturation [m/s], [rad/s] (uniform scaling).
+      continuity_rate: ``mu`` of the continuity term, or None.
+    """
+
+    dt: float = 0.01
+    threshold: float = 1e-10
+    rcond: float = 1e-6
+    v_max: float = 1.0
+    w_max: float = float(jnp.pi / 2)
+    continuity_rate: float | None = None
+
+
+DEFAULT_SETTINGS = ServoSettings()
+
+#: ViSP-compatible settings, for comparing with ``vpSimulatorCamera`` + ``vpServo``
+#: (EYEINHAND_CAMERA, PSEUDO_INVERSE) iteration for iteration:
+#: - integration: ``wMc = wMc * vpExponentialMap::direct(v, dt)``, the exact SE(3)
+#:   exponential of the camera-frame twist, as :func:`rollout` does;
+#: - sampling time 40 ms (``vpRobotSimulator``'s default);
+#: - saturation: ``vpRobot::saturateVelocities``, uniform scaling so that no
+#:   component exceeds 1 m/s or 90 deg/s (the limits ViSP's camera-simulator
+#:   examples set);
+#: - pseudo-inverse: ``vpMatrix::pseudoInverse`` drops singular values below 1e-6
+#:   times the largest;
+#: - stopping rule: the loop ends once ``task.getError().sumSquare()`` is below a
+#:   threshold (here 1e-10; set it to the one of the ViSP program compared with).
+#: jaxservo measures the features before the motion of each step, as a ViSP loop
+#: does (``getPosition``, project, ``computeControlLaw``, ``setVelocity``).
+VISP = ServoSettings(dt=0.04, threshold=1e-10, rcond=1e-6, v_max=1.0, w_max=float(jnp.pi / 2))
+
+
 class Rollout(NamedTuple):
     history: History
     converged: Array  # () bool
@@ -79,17 +117,22 @@ def rollout(
     key: Array,
     *,
     steps: int,
-    dt: float,
-    threshold: float = 1e-10,
-    continuity_rate: float | None = None,
+    settings: ServoSettings = DEFAULT_SETTINGS,
 ) -> Rollout:
-    """Roll out one IBVS episode of ``steps`` steps of ``dt`` seconds.
+    """Roll out one IBVS episode of ``steps`` steps of ``settings.dt`` seconds.
 
     Stops (freezes the pose, zeroes the twist) from the first step whose squared
-    feature error is below ``threshold``. Where the depth solver is not valid,
-    the desired depths are used.
+    feature error is below ``settings.threshold``. Where the depth solver is not
+    valid, the desired depths are used.
     """
-    ctrl = ibvs_controller(episode.gain, continuity_rate=continuity_rate)
+    dt, threshold = settings.dt, settings.threshold
+    ctrl = ibvs_controller(
+        episode.gain,
+        rcond=settings.rcond,
+        continuity_rate=settings.continuity_rate,
+        v_max=settings.v_max,
+        w_max=settings.w_max,
+    )
     p_o = face.vertices()
     xy_star = normalize(camera, episode.uv_star)
 

@@ -9,7 +9,7 @@ import pytest
 
 import jaxservo as js
 from jaxservo import ibvs
-from jaxservo.sim_camera import Episode, rollout
+from jaxservo.sim_camera import VISP, Episode, ServoSettings, rollout
 from jaxservo.transforms import se3_exp, so3_exp, transform_points
 
 
@@ -145,7 +145,13 @@ def _episode(rule, *, rounding=False, noise=0.0, dx=0.01, rz=0.1, gain=0.5, z=0.
 
 @functools.cache
 def _batched(steps):
-    return jax.jit(jax.vmap(lambda ep, k: rollout(CAM, FACE, ep, k, steps=steps, dt=DT, threshold=1e-12)))
+    return jax.jit(
+        jax.vmap(
+            lambda ep, k: rollout(
+                CAM, FACE, ep, k, steps=steps, settings=ServoSettings(dt=DT, threshold=1e-12)
+            )
+        )
+    )
 
 
 def _run(episodes, steps=400):
@@ -229,3 +235,24 @@ def test_batch_over_rules_gains_and_noise():
             k = int(np.argmin(act))
             assert int(r.converged_step[i]) == k
             np.testing.assert_array_equal(np.asarray(r.history.v[i, k:]), 0.0)
+
+
+def test_visp_settings_one_step():
+    """One ViSP-style iteration by hand: measure, v = -lam pinv(L) e, saturate,
+    wMc <- wMc exp(v dt)."""
+    ep = _episode("current", dx=0.05, rz=0.5, gain=20.0)  # a high gain: saturation is active
+    r = rollout(CAM, FACE, ep, jax.random.PRNGKey(0), steps=2, settings=VISP)
+    p_w = FACE.vertices()
+    p_c = (p_w - ep.t_w_c[None, :]) @ ep.R_w_c
+    xy, xs = p_c[:, :2] / p_c[:, 2:3], js.normalize(CAM, ep.uv_star)
+    e = np.asarray((xy - xs).reshape(-1))
+    L = np.asarray(ibvs.interaction_matrix(xy, p_c[:, 2]))
+    v = -20.0 * np.linalg.pinv(L, rcond=1e-6) @ e
+    limits = np.array([1.0] * 3 + [np.pi / 2] * 3)
+    ratio = np.max(np.abs(v) / limits)
+    assert ratio > 1.0  # this step is saturated
+    v = v / ratio
+    np.testing.assert_allclose(r.history.v[0], v, atol=1e-9)
+    R, t = se3_exp(jnp.asarray(v) * 0.04)
+    np.testing.assert_allclose(r.history.t_w_c[1], ep.t_w_c + ep.R_w_c @ t, atol=1e-12)
+    np.testing.assert_allclose(r.history.R_w_c[1], ep.R_w_c @ R, atol=1e-12)
