@@ -17,6 +17,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxservo._linalg import solve_small
+
 Array = jax.Array
 
 #: Depth rules for the estimated interaction matrix, in index order.
@@ -81,6 +83,26 @@ def estimated_interaction(
     )
     onehot = jnp.arange(len(DEPTH_RULES)) == rule_index(rule)
     return jnp.sum(jnp.where(onehot[:, None, None], Ls, 0.0), axis=0)
+
+
+def pinv_apply(
+    L: Array, e: Array, *, rcond: float = 1e-6, damping: float = 0.0, method: str = "svd"
+) -> Array:
+    """``pinv(L) e`` (6,) for ``L`` (2n, 6), ``e`` (2n,).
+
+    ``method="svd"``: :func:`pinv` (ViSP's thresholded SVD). ``method="normal"``:
+    solve ``(L^T L + damping^2 I) u = L^T e`` by unrolled elimination, about 4x
+    faster under ``vmap`` on CPU (no batched LAPACK call); it assumes ``L`` has
+    full column rank (true for three or more non-collinear points), drops no
+    singular value, and returns 0 where ``L^T L`` is singular.
+    """
+    if method == "svd":
+        return pinv(L, rcond=rcond, damping=damping) @ e
+    if method != "normal":
+        raise ValueError(f"method must be 'svd' or 'normal', got {method!r}")
+    A = jnp.sum(L[:, :, None] * L[:, None, :], axis=0) + damping * damping * jnp.eye(6, dtype=L.dtype)
+    u, _ = solve_small(A, jnp.sum(L * e[:, None], axis=0))
+    return u
 
 
 def pinv(L: Array, *, rcond: float = 1e-6, damping: float = 0.0) -> Array:
@@ -151,15 +173,17 @@ def ibvs_controller(
     continuity_rate: float | None = None,
     v_max: float = 1.0,
     w_max: float = jnp.pi / 2,
+    pinv_method: str = "svd",
 ) -> Controller:
     """``v_c = -lambda(x) pinv(L_hat) e``, saturated, with an optional continuity term.
 
+    ``pinv_method``: see :func:`pinv_apply`.
     With ``continuity_rate = mu`` (Mansard and Chaumette), the twist starts from
     zero: ``v_c = -lambda (pinv(L_hat) e - exp(-mu t) pinv(L_hat(0)) e(0))``.
     """
 
     def raw(L_hat, e):
-        u = pinv(L_hat, rcond=rcond, damping=damping) @ e
+        u = pinv_apply(L_hat, e, rcond=rcond, damping=damping, method=pinv_method)
         return u, gain(jnp.max(jnp.abs(u)))
 
     def init(L_hat, e):

@@ -75,6 +75,11 @@ class ServoSettings(NamedTuple):
       rcond: relative singular-value threshold of the pseudo-inverse.
       v_max, w_max: twist saturation [m/s], [rad/s] (uniform scaling).
       continuity_rate: ``mu`` of the continuity term, or None.
+      pinv_method: ``"svd"`` (ViSP's thresholded SVD) or ``"normal"`` (normal
+        equations, ~4x cheaper; see :func:`jaxservo.ibvs.pinv_apply`).
+      depth_method: :func:`jaxservo.depth_from_face` method for the estimated
+        depths: ``"paper"`` (the paper's two triplets, ~10x cheaper) or
+        ``"refine"`` (least squares over the six distances, more accurate).
     """
 
     dt: float = 0.01
@@ -83,6 +88,8 @@ class ServoSettings(NamedTuple):
     v_max: float = 1.0
     w_max: float = float(jnp.pi / 2)
     continuity_rate: float | None = None
+    pinv_method: str = "svd"
+    depth_method: str = "paper"
 
 
 DEFAULT_SETTINGS = ServoSettings()
@@ -132,6 +139,7 @@ def rollout(
         continuity_rate=settings.continuity_rate,
         v_max=settings.v_max,
         w_max=settings.w_max,
+        pinv_method=settings.pinv_method,
     )
     p_o = face.vertices()
     xy_star = normalize(camera, episode.uv_star)
@@ -142,7 +150,7 @@ def rollout(
         uv = project(camera, p_c)
         uv = jnp.where(episode.rounding, quantize(uv), uv)
         uv = uv + episode.noise_px * jax.random.normal(k, uv.shape, uv.dtype)
-        est = depth_from_face(camera, uv, face)
+        est = depth_from_face(camera, uv, face, method=settings.depth_method)
         z_est = jnp.where(est.valid, est.z, episode.z_star)
         xy = normalize(camera, uv)
         e = (xy - xy_star).reshape(-1)

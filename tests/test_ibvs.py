@@ -61,6 +61,19 @@ def test_pinv_against_numpy(damping):
     np.testing.assert_allclose(ibvs.pinv(jnp.asarray(L2)), np.linalg.pinv(L2, rcond=1e-6), atol=1e-9)
 
 
+def test_pinv_normal_equations_match_svd_on_full_rank():
+    rng = np.random.default_rng(4)
+    L, e = jnp.asarray(rng.normal(size=(8, 6))), jnp.asarray(rng.normal(size=8))
+    np.testing.assert_allclose(
+        ibvs.pinv_apply(L, e, method="normal"), np.linalg.pinv(np.asarray(L)) @ np.asarray(e), atol=1e-10
+    )
+    np.testing.assert_allclose(
+        ibvs.pinv_apply(L, e, method="normal", damping=0.1), ibvs.pinv(L, damping=0.1) @ e, atol=1e-10
+    )
+    with pytest.raises(ValueError, match="method"):
+        ibvs.pinv_apply(L, e, method="qr")
+
+
 def test_adaptive_gain():
     g = ibvs.Gain(4.0, 0.4, 30.0)
     np.testing.assert_allclose(g(jnp.asarray(0.0)), 4.0)
@@ -175,7 +188,8 @@ def test_estimated_depth_without_noise_matches_true_depth_and_rounding_is_bounde
     h = r.history
     # Noise-free estimates are exact, so "current" runs as "true" does.
     np.testing.assert_allclose(h.t_w_c[1], h.t_w_c[0], atol=1e-9)
-    np.testing.assert_allclose(h.z_est[1], h.z_true[1], rtol=1e-9)
+    # Fronto-parallel views are P3P double roots, where float64 keeps ~sqrt(eps).
+    np.testing.assert_allclose(h.z_est[1], h.z_true[1], rtol=1e-7)
     err = np.asarray(h.error)
     for i in (0, 1, 3):  # exp(-2 lambda t) over 15 s at lambda = 0.5: about 3e-7
         assert err[i, -1] < 1e-6 * err[i, 0]
