@@ -17,11 +17,29 @@ import jax.numpy as jnp
 
 from jaxservo.camera import Camera, normalize, project, quantize
 from jaxservo.depth import depth_from_face
-from jaxservo.geometry import Rectangle
+from jaxservo.geometry import Cuboid, Rectangle
 from jaxservo.ibvs import Gain, estimated_interaction, ibvs_controller
 from jaxservo.transforms import se3_exp, transform_points
 
 Array = jax.Array
+
+
+class Target(NamedTuple):
+    """The servoed face of a known object: its four vertices in the object frame
+    (paper label order) and the rectangle they form (for the depth solver)."""
+
+    p_o: Array  # (4, 3) [m]
+    face: Rectangle
+
+    @staticmethod
+    def of_rectangle(face: Rectangle) -> Target:
+        """A planar target: the rectangle itself, centred in its object frame."""
+        return Target(face.vertices(), face)
+
+    @staticmethod
+    def of_cuboid(cuboid: Cuboid, face: int) -> Target:
+        """Face ``face`` of a cuboid (vertices from :meth:`Cuboid.face_vertices`)."""
+        return Target(cuboid.face_vertices(face), cuboid.face(face))
 
 
 class Episode(NamedTuple):
@@ -119,7 +137,7 @@ class Rollout(NamedTuple):
 
 def rollout(
     camera: Camera,
-    face: Rectangle,
+    target: Target | Rectangle,
     episode: Episode,
     key: Array,
     *,
@@ -127,6 +145,9 @@ def rollout(
     settings: ServoSettings = DEFAULT_SETTINGS,
 ) -> Rollout:
     """Roll out one IBVS episode of ``steps`` steps of ``settings.dt`` seconds.
+
+    ``target`` is a :class:`Target` (e.g. a cuboid's face) or a :class:`Rectangle`
+    centred in its object frame; ``episode.R_w_o, t_w_o`` place its object frame.
 
     Stops (freezes the pose, zeroes the twist) from the first step whose squared
     feature error is below ``settings.threshold``. Where the depth solver is not
@@ -141,7 +162,9 @@ def rollout(
         w_max=settings.w_max,
         pinv_method=settings.pinv_method,
     )
-    p_o = face.vertices()
+    if isinstance(target, Rectangle):
+        target = Target.of_rectangle(target)
+    p_o, face = target.p_o, target.face
     xy_star = normalize(camera, episode.uv_star)
 
     def measure(R_w_c, t_w_c, k):

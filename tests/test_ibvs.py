@@ -9,7 +9,7 @@ import pytest
 
 import jaxservo as js
 from jaxservo import ibvs
-from jaxservo.sim_camera import VISP, Episode, ServoSettings, rollout
+from jaxservo.sim_camera import VISP, Episode, ServoSettings, Target, rollout
 from jaxservo.transforms import se3_exp, so3_exp, transform_points
 
 
@@ -270,3 +270,30 @@ def test_visp_settings_one_step():
     R, t = se3_exp(jnp.asarray(v) * 0.04)
     np.testing.assert_allclose(r.history.t_w_c[1], ep.t_w_c + ep.R_w_c @ t, atol=1e-12)
     np.testing.assert_allclose(r.history.R_w_c[1], ep.R_w_c @ R, atol=1e-12)
+
+
+def test_cuboid_face_target():
+    """Servo on the +z face of a cuboid: the same loop, vertices off the object origin."""
+    cub = js.Cuboid(0.03, 0.02, 0.05)
+    target = Target.of_cuboid(cub, 1)  # z = +c/2, outward +z
+    # Object frame turned so the face looks at the camera (its normal along world -z).
+    R_w_o = so3_exp(jnp.array([np.pi, 0.0, 0.0]))
+    p_w = target.p_o @ R_w_o.T
+    t_w_cs = jnp.array([0.0, 0.0, float(jnp.min(p_w[:, 2])) - 0.3])
+    p_cs = p_w - t_w_cs[None, :]
+    ep = _episode("current")._replace(
+        R_w_o=R_w_o,
+        t_w_o=jnp.zeros(3),
+        uv_star=js.project(CAM, p_cs),
+        z_star=p_cs[:, 2],
+        t_w_c=t_w_cs + jnp.array([0.01, -0.01, -0.02]),
+    )
+    r = rollout(
+        CAM, target, ep, jax.random.PRNGKey(0), steps=600, settings=ServoSettings(dt=DT, threshold=1e-12)
+    )
+    err = np.asarray(r.history.error)
+    # With 8 features for 6 DOF, L pinv(L) is a projector: the decay is not purely
+    # exponential once L changes along the path; require a 300-fold reduction.
+    assert err[-1] < 3e-3 * err[0]
+    np.testing.assert_allclose(r.history.t_w_c[-1], t_w_cs, atol=1e-3)  # reached the desired pose
+    np.testing.assert_allclose(r.history.z_est[0], r.history.z_true[0], rtol=1e-7)
