@@ -38,7 +38,7 @@ FACE = js.square(0.02)
 SETTINGS = ServoSettings(dt=0.04, threshold=0.0, pinv_method="normal")
 
 
-def episodes(n: int, seed: int = 0) -> Episode:
+def episodes(n: int, seed: int = 0, rounding: bool = True) -> Episode:
     rng = np.random.default_rng(seed)
     p_o = np.asarray(FACE.vertices())
     t_w_cs = np.array([0.0, 0.0, -0.35])
@@ -58,7 +58,7 @@ def episodes(n: int, seed: int = 0) -> Episode:
         rule=f(rule_index("current")),
         gain=js.Gain(f(0.5), f(0.5), f(0.0)),
         noise_px=f(0.0),
-        rounding=f(True),
+        rounding=f(rounding),
         z_const=f(0.35),
     )
 
@@ -71,7 +71,8 @@ def numpy_episode(ep: dict, i: int, steps: int, K: np.ndarray, p_o: np.ndarray):
     limits = np.array([1.0] * 3 + [np.pi / 2] * 3)
     for _ in range(steps - 1):  # the last recorded pose is before the last motion
         p_c = (p_o - t) @ R
-        uv = np.round(p_c[:, :2] / p_c[:, 2:3] * np.diag(K)[:2] + K[:2, 2])
+        uv = p_c[:, :2] / p_c[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
+        uv = np.round(uv) if ep["rounding"][i] else uv
         z, ok = opencv_ippe_square(0.02, uv, K)
         z = z if ok else z_star
         xy = (uv - K[:2, 2]) / np.diag(K)[:2]
@@ -102,9 +103,10 @@ def main():
     ap.add_argument("--sizes", default="1,64,1024,4096")
     ap.add_argument("--numpy-episodes", type=int, default=10)
     ap.add_argument("--out", default="results/bench_servo.json")
+    ap.add_argument("--exact-pixels", action="store_true", help="no rounding (checks that both loops agree)")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
-    ep = episodes(max(sizes))
+    ep = episodes(max(sizes), rounding=not args.exact_pixels)
     n_np = args.numpy_episodes
     ep_np = {k: np.asarray(v) for k, v in ep._asdict().items() if k != "gain"}
     K, p_o = np.asarray(CAM.K), np.asarray(FACE.vertices())

@@ -1,7 +1,8 @@
 """jaxservo: differentiable image-based visual servoing in JAX.
 
 Depth of feature points from a known geometric model (the paper's equations
-(17)-(19)), a pinhole camera model, and known object models. Every numerical
+(17)-(19)), a pinhole camera model, known object models, the IBVS law and a
+batched free-flying camera. Every numerical
 function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
@@ -51,10 +52,13 @@ from jaxservo.ibvs import (
     ibvs_controller,
     interaction_matrix,
     pinv,
+    pinv_apply,
     saturate,
 )
 from jaxservo.p3p import p3p_candidates
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
+from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, Target
+from jaxservo.sim_camera import rollout as rollout_camera
 from jaxservo.transforms import se3_exp, so3_exp, transform_points
 
 __version__ = "0.1.0"
@@ -69,6 +73,14 @@ __all__ = [
     "ibvs_controller",
     "interaction_matrix",
     "pinv",
+    "pinv_apply",
+    "Episode",
+    "History",
+    "Rollout",
+    "ServoSettings",
+    "Target",
+    "VISP",
+    "rollout_camera",
     "saturate",
     "se3_exp",
     "Camera",
