@@ -299,3 +299,17 @@ def test_cuboid_face_target():
         r.history.t_w_c[-1], t_w_cs, atol=2e-3
     )  # near the desired pose (2 cm off at start)
     np.testing.assert_allclose(r.history.z_est[0], r.history.z_true[0], rtol=1e-7)
+
+
+@pytest.mark.timeout(300)
+def test_largest_shipped_batch_runs():
+    """Batch 4096 (the benchmark's largest) with the default SVD pseudo-inverse:
+    batched LAPACK calls were seen to hang at this size elsewhere."""
+    ep = _episode("current", rounding=True)
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4096,) + jnp.shape(x)), ep)
+    keys = jax.random.split(jax.random.PRNGKey(1), 4096)
+    f = jax.jit(jax.vmap(lambda e, k: rollout(CAM, FACE, e, k, steps=20, settings=ServoSettings(dt=DT))))
+    r = f(batch, keys)
+    assert r.history.error.shape == (4096, 20)
+    assert bool(jnp.all(jnp.isfinite(r.history.v)))
+    assert bool(jnp.all(r.history.error[:, -1] < r.history.error[:, 0]))
