@@ -71,13 +71,15 @@ def estimated_interaction(
     - ``mean``: ViSP's ``(L(s, Z_est) + L(s*, Z*)) / 2``.
     - ``constant``: ``L(s, z_const)``.
     """
+    L_current = interaction_matrix(xy, z_est)
+    L_desired = interaction_matrix(xy_star, z_star)
     Ls = jnp.stack(
         [
             interaction_matrix(xy, z_true),
-            interaction_matrix(xy, z_est),
-            interaction_matrix(xy_star, z_star),
+            L_current,
+            L_desired,
             interaction_matrix(xy, 0.5 * (z_star + z_est)),
-            0.5 * (interaction_matrix(xy, z_est) + interaction_matrix(xy_star, z_star)),
+            0.5 * (L_current + L_desired),
             interaction_matrix(xy, jnp.broadcast_to(jnp.asarray(z_const, xy.dtype), z_true.shape)),
         ]
     )

@@ -166,9 +166,9 @@ def rollout(
         target = Target.of_rectangle(target)
     p_o, face = target.p_o, target.face
     xy_star = normalize(camera, episode.uv_star)
+    p_w = transform_points(episode.R_w_o, episode.t_w_o, p_o)  # the target does not move
 
     def measure(R_w_c, t_w_c, k):
-        p_w = transform_points(episode.R_w_o, episode.t_w_o, p_o)
         p_c = (p_w - t_w_c[None, :]) @ R_w_c  # R_c_w = R_w_c^T
         uv = project(camera, p_c)
         uv = jnp.where(episode.rounding, quantize(uv), uv)
