@@ -188,8 +188,10 @@ def rollout(
         )
         return uv, e, L_hat, z_est, p_c[:, 2], est.valid
 
-    k0, key = jax.random.split(key)
-    _, e0, L0, *_ = measure(episode.R_w_c, episode.t_w_c, k0)
+    keys = jax.random.split(key, steps)
+    # The controller starts from the first step's own measurement (same noise key),
+    # so that with the continuity term the first twist is exactly zero.
+    _, e0, L0, *_ = measure(episode.R_w_c, episode.t_w_c, keys[0])
     state0 = ctrl.init(L0, e0)
 
     def body(carry, k):
@@ -205,6 +207,6 @@ def rollout(
         return (R_new, t_new, state, done), rec
 
     init = (episode.R_w_c, episode.t_w_c, state0, jnp.zeros((), bool))
-    (_, _, _, done), hist = jax.lax.scan(body, init, jax.random.split(key, steps))
+    (_, _, _, done), hist = jax.lax.scan(body, init, keys)
     first = jnp.where(done, jnp.sum(hist.active.astype(jnp.int32)), steps)
     return Rollout(hist, done, first)

@@ -313,3 +313,11 @@ def test_largest_shipped_batch_runs():
     assert r.history.error.shape == (4096, 20)
     assert bool(jnp.all(jnp.isfinite(r.history.v)))
     assert bool(jnp.all(r.history.error[:, -1] < r.history.error[:, 0]))
+
+
+def test_continuity_term_in_the_rollout_starts_from_zero_under_noise():
+    ep = _episode("current", rounding=True, noise=0.5)
+    settings = ServoSettings(dt=DT, continuity_rate=4.0)
+    r = rollout(CAM, FACE, ep, jax.random.PRNGKey(3), steps=3, settings=settings)
+    np.testing.assert_allclose(r.history.v[0], 0.0, atol=1e-12)  # ulps; 0.5 px noise would give ~1e-3
+    assert float(jnp.max(jnp.abs(r.history.v[1]))) > 0
