@@ -1,12 +1,21 @@
 """jaxservo: differentiable image-based visual servoing in JAX.
 
 Depth of feature points from a known geometric model (the paper's equations
-(17)-(19)), a pinhole camera model, known object models, the IBVS law and a
-batched free-flying camera. Every numerical
+(17)-(19)), a pinhole camera model, known object models, the IBVS law, a
+batched free-flying camera and the paper's eye-in-hand arm in MJX. Every numerical
 function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
 
+from jaxservo.arm import (
+    Arm,
+    camera_jacobian,
+    joint_velocity,
+    load_mj_model,
+    make_arm,
+    manipulability,
+    solve_ik,
+)
 from jaxservo.camera import (
     Camera,
     camera_to_mujoco,
@@ -55,63 +64,87 @@ from jaxservo.ibvs import (
     pinv_apply,
     saturate,
 )
+from jaxservo.joint_control import PIGains, PIState, pi_torque
 from jaxservo.p3p import p3p_candidates
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
+from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
+from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
+from jaxservo.sim_arm import rollout as rollout_arm
 from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, Target
 from jaxservo.sim_camera import rollout as rollout_camera
-from jaxservo.transforms import se3_exp, so3_exp, transform_points
+from jaxservo.transforms import se3_exp, so3_exp, so3_log, transform_points
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "DEPTH_RULES",
+    "Arm",
+    "ArmEpisode",
+    "ArmHistory",
+    "ArmRollout",
+    "ArmSettings",
+    "Camera",
     "Controller",
     "ControllerState",
-    "Gain",
-    "constant_gain",
-    "estimated_interaction",
-    "ibvs_controller",
-    "interaction_matrix",
-    "pinv",
-    "pinv_apply",
-    "Episode",
-    "History",
-    "Rollout",
-    "ServoSettings",
-    "Target",
-    "VISP",
-    "rollout_camera",
-    "saturate",
-    "se3_exp",
-    "Camera",
     "Cuboid",
+    "DEPTH_RULES",
     "DepthResult",
+    "Episode",
     "FACE_PAIRS",
+    "Gain",
+    "History",
+    "PIGains",
+    "PIState",
     "Rectangle",
+    "Rollout",
+    "RunConfig",
+    "ServoSettings",
     "TRIPLET_123",
     "TRIPLET_124",
+    "Target",
     "TwoTripletResult",
+    "VISP",
+    "build_scenario",
+    "camera_jacobian",
     "camera_to_mujoco",
+    "constant_gain",
     "denormalize",
     "depth_from_face",
     "depth_from_triplet",
+    "episodes_from",
+    "estimated_interaction",
     "face_points",
     "flea3",
+    "ibvs_controller",
     "in_view",
+    "interaction_matrix",
+    "joint_velocity",
+    "load_mj_model",
+    "make_arm",
+    "manipulability",
     "mujoco_to_camera",
     "newton_triplet",
     "normalize",
     "p3p_candidates",
     "pair_distances",
+    "pi_torque",
+    "pinv",
+    "pinv_apply",
     "pixel_noise",
     "project",
     "quantize",
     "ray",
     "refine_face",
+    "rollout_arm",
+    "rollout_camera",
     "rotation_mujoco_to_camera",
-    "sample_face_pose",
+    "run_scenario",
     "sample_face_points",
+    "sample_face_pose",
+    "saturate",
+    "se3_exp",
     "so3_exp",
+    "so3_log",
+    "solve_ik",
     "square",
     "transform_points",
     "triplet_distances",

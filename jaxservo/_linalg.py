@@ -31,10 +31,7 @@ def solve_small(A: Array, b: Array, *, rtol: float | None = None) -> tuple[Array
     pivots = []
     for k in range(n):
         p = jnp.argmax(jnp.abs(A[k:, k])) + k
-        row_k, row_p = A[k], A[p]
-        A = jnp.where(
-            (rows == k)[:, None], row_p[None, :], jnp.where((rows == p)[:, None], row_k[None, :], A)
-        )
+        A = _swap_rows(A, rows, k, p)
         b_k, b_p = b[k], b[p]
         b = jnp.where(rows == k, b_p, jnp.where(rows == p, b_k, b))
         pivot = A[k, k]
@@ -54,6 +51,28 @@ def solve_small(A: Array, b: Array, *, rtol: float | None = None) -> tuple[Array
         x[k] = s / pivots[k]
     x = jnp.stack(x)
     return jnp.where(ok, x, jnp.zeros_like(x)), ok
+
+
+def _swap_rows(A: Array, rows: Array, k: int, p: Array) -> Array:
+    row_k, row_p = A[k], A[p]
+    return jnp.where((rows == k)[:, None], row_p[None, :], jnp.where((rows == p)[:, None], row_k[None, :], A))
+
+
+def det_small(A: Array) -> Array:
+    """Determinant of a small (n, n) ``A`` by Gaussian elimination with partial
+    pivoting, unrolled (no LAPACK call under ``vmap``)."""
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    det = jnp.ones((), A.dtype)
+    for k in range(n):
+        p = jnp.argmax(jnp.abs(A[k:, k])) + k
+        A = _swap_rows(A, rows, k, p)
+        pivot = A[k, k]
+        det = det * jnp.where(p != k, -pivot, pivot)
+        if k + 1 < n:
+            f = A[k + 1 :, k] / jnp.where(pivot == 0, 1.0, pivot)
+            A = A.at[k + 1 :].add(-f[:, None] * A[k][None, :])
+    return det
 
 
 def safe_norm(x: Array, axis: int = -1, keepdims: bool = False) -> Array:

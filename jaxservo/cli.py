@@ -1,11 +1,14 @@
 """The ``jaxservo`` command line.
 
+  jaxservo run [--config FILE] [--out DIR]             the arm experiment (Figs. 5-9)
   jaxservo depth-tables [--config FILE] [--out DIR]    Tables I-VIII of the paper
   jaxservo compare-opencv [--config FILE] [--out DIR]  depth solvers vs OpenCV
 
 Each command runs its built-in default configuration when no ``--config`` is
-given, prints its tables, and writes ``results.json``, the resolved
-``config.yaml`` and ``tables.txt`` into the output folder it prints.
+given, prints its results, and writes them with the resolved ``config.yaml``
+into the output folder it prints: ``run`` writes ``summary.json``,
+``summary.txt``, ``trajectory.npz`` and the figures (PNG); the studies write
+``results.json`` and ``tables.txt``.
 """
 
 from __future__ import annotations
@@ -43,9 +46,8 @@ def _progress(msg: str) -> None:
     print("  " + msg, file=sys.stderr, flush=True)
 
 
-def _run_study(args, cls, run, fmt, name: str) -> int:
+def _load_config(args, cls):
     from jaxservo import config as cfgmod
-    from jaxservo import io
 
     try:
         cfg = cfgmod.load(cls, args.config) if args.config else cls()
@@ -53,6 +55,16 @@ def _run_study(args, cls, run, fmt, name: str) -> int:
             cfg.check()
     except cfgmod.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
+        return None
+    return cfg
+
+
+def _run_study(args, cls, run, fmt, name: str) -> int:
+    from jaxservo import config as cfgmod
+    from jaxservo import io
+
+    cfg = _load_config(args, cls)
+    if cfg is None:
         return 2
     _setup_jax(cfg.dtype)
     out = _out_dir(args.out, name)
@@ -65,6 +77,40 @@ def _run_study(args, cls, run, fmt, name: str) -> int:
     io.atomic_write_text(out / "tables.txt", text + "\n")
     io.write_json(out / "results.json", {"config": cfgmod.to_dict(cfg), "results": res})
     print(f"results: {out / 'results.json'}")
+    return 0
+
+
+def _run(args) -> int:
+    from jaxservo.scenario import RunConfig
+
+    cfg = _load_config(args, RunConfig)
+    if cfg is None:
+        return 2
+    _setup_jax(cfg.dtype)
+    import numpy as np
+
+    from jaxservo import config as cfgmod
+    from jaxservo import io, plots
+    from jaxservo.scenario import format_summary, run_scenario
+
+    out = _out_dir(args.out, "run")
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_yaml(out / "config.yaml", cfgmod.to_dict(cfg))
+    print(f"run: writing to {out}", flush=True)
+    try:
+        summary, main = run_scenario(cfg, _progress)
+    except cfgmod.ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    text = format_summary(summary)
+    print(text)
+    io.atomic_write_text(out / "summary.txt", text + "\n")
+    io.write_json(out / "summary.json", {"config": cfgmod.to_dict(cfg), "summary": summary})
+    io.write_npz(out / "trajectory.npz", main.history._asdict())
+    uv_star = np.asarray(summary["scenario"]["uv_star_px"])
+    for p in plots.arm_figures(main.history, uv_star, summary["scenario"]["image_size_px"], out):
+        print(f"figure: {p}")
+    print(f"summary: {out / 'summary.json'}")
     return 0
 
 
@@ -84,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="jaxservo", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for name, fn, help_ in (
+        ("run", _run, "the paper's eye-in-hand arm experiment in MJX (Figs. 5-9)"),
         ("depth-tables", _depth_tables, "reproduce the paper's depth Tables I-VIII"),
         ("compare-opencv", _compare_opencv, "compare the depth solvers with OpenCV's"),
     ):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -26,19 +27,26 @@ def _plain(x: Any) -> Any:
     return x
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` via a temporary file and rename (never half a file)."""
+@contextlib.contextmanager
+def _atomic(path: str | Path, mode: str):
+    """Open a temporary file beside ``path``; rename it over ``path`` on success."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, mode) as f:
+            yield f
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` via a temporary file and rename (never half a file)."""
+    with _atomic(path, "w") as f:
+        f.write(text)
+    return Path(path)
 
 
 def write_json(path: str | Path, data: Any) -> Path:
@@ -47,3 +55,10 @@ def write_json(path: str | Path, data: Any) -> Path:
 
 def write_yaml(path: str | Path, data: Any) -> Path:
     return atomic_write_text(path, yaml.safe_dump(_plain(data), sort_keys=False))
+
+
+def write_npz(path: str | Path, arrays: dict) -> Path:
+    """Write named arrays to ``path`` (``.npz``) atomically."""
+    with _atomic(path, "wb") as f:
+        np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+    return Path(path)

@@ -60,3 +60,16 @@ def se3_exp(xi: Array) -> tuple[Array, Array]:
     K = skew(w)
     V = jnp.eye(3, dtype=xi.dtype) + b * K + c * (K @ K)
     return so3_exp(w), V @ v
+
+
+def so3_log(R: Array) -> Array:
+    """Rotation matrix (3, 3) -> rotation vector (3,) [rad], the inverse of :func:`so3_exp`
+    for angles below pi (smooth at the identity; less accurate within ~1e-4 rad of pi)."""
+    w = 0.5 * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s2 = jnp.sum(w * w)
+    small = s2 < 1e-12
+    s = jnp.sqrt(jnp.where(small, 1.0, s2))
+    c = 0.5 * (jnp.trace(R) - 1.0)
+    theta = jnp.arctan2(s, c)
+    scale = jnp.where(small, 1.0 + s2 / 6.0, theta / s)
+    return scale * w

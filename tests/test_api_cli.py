@@ -12,6 +12,7 @@ from jaxservo import config as cfgmod
 from jaxservo.cli import main
 from jaxservo.compare import CompareConfig, compare_with_opencv
 from jaxservo.paper import DepthTablesConfig
+from jaxservo.scenario import RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,7 +40,7 @@ def test_readme_commands_are_those_ci_runs():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "pip install -e '.[test]'" in readme and "pip install -q -e '.[test]'" in ci
     assert ".venv/bin/python -m pytest" in readme and ".venv/bin/python -m pytest" in ci
-    assert ".venv/bin/jaxservo depth-tables" in readme
+    assert ".venv/bin/pip install -e . && .venv/bin/jaxservo run\n" in readme
 
 
 def test_depth_tables_command(tmp_path, capsys):
@@ -82,15 +83,19 @@ def test_bad_config_names_the_field(tmp_path, capsys, yaml_text, field):
     assert f"'{field}'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["depth_tables.yaml", "depth_tables_quick.yaml", "compare_opencv.yaml"])
+CONFIG_CLASSES = {"compare": CompareConfig, "depth": DepthTablesConfig, "run": RunConfig}
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
 def test_shipped_configs_load(name):
-    cls = CompareConfig if name.startswith("compare") else DepthTablesConfig
+    cls = CONFIG_CLASSES[name.split("_")[0].split(".")[0]]
     cfg = cfgmod.load(cls, ROOT / "configs" / name)
     assert cfgmod.from_dict(cls, cfgmod.to_dict(cfg)) == cfg
 
 
-def test_default_config_file_equals_built_in_default():
+def test_default_config_files_equal_built_in_defaults():
     assert cfgmod.load(DepthTablesConfig, ROOT / "configs/depth_tables.yaml") == DepthTablesConfig()
+    assert cfgmod.load(RunConfig, ROOT / "configs/run.yaml") == RunConfig()
 
 
 def test_against_opencv_small():

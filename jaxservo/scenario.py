@@ -1,0 +1,402 @@
+"""The paper's experiment on the arm (section IV-C, Figs. 5-9): its configuration,
+episodes built from it, and the main job ``jaxservo run``.
+
+A scenario places the camera at a desired pose looking at the target, teaches
+the desired image there (measured like every other image: integer pixels when
+``rounding`` is on), and starts the arm at rest at an initial camera pose given
+relative to the desired one. Both poses are solved to joint angles by
+:func:`jaxservo.arm.solve_ik`. The functions return numbers; plotting and files
+are the caller's (``plots``, ``io``, ``cli``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
+from jaxservo.camera import Camera, in_view, project, quantize
+from jaxservo.config import ConfigError, require
+from jaxservo.ibvs import DEPTH_RULES, Gain, rule_index
+from jaxservo.joint_control import PIGains
+from jaxservo.sim_arm import ArmEpisode, ArmRollout, ArmSettings, rollout
+from jaxservo.sim_camera import Target
+from jaxservo.transforms import so3_exp, transform_points
+
+
+@dataclasses.dataclass(frozen=True)
+class GainConfig:
+    """Vision gain ``lambda(x) = (l0 - linf) exp(-l0_slope x / (l0 - linf)) + linf``;
+    ``l0 = linf`` is a constant gain (the paper's P-type loop)."""
+
+    l0: float = 0.5
+    linf: float = 0.5
+    l0_slope: float = 0.0
+
+    def check(self, prefix: str = "") -> None:
+        require(self.linf > 0, prefix + "linf", "a positive gain", self.linf)
+        require(self.l0 >= self.linf, prefix + "l0", "a gain >= linf", self.l0)
+        require(self.l0_slope >= 0, prefix + "l0_slope", "a slope >= 0", self.l0_slope)
+
+    def gain(self) -> Gain:
+        return Gain(self.l0, self.linf, self.l0_slope)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """One arm scenario: the paper's experiment by default. Saved with its results.
+
+    Attributes:
+      target: ``square`` (the paper's 2 cm square) or ``cuboid`` (its top face).
+      desired_depth: camera-to-target distance at the desired pose [m].
+      desired_tilt_deg: tilt of the desired viewing direction about the target's
+        x and y axes [deg]; desired_roll_deg: about the optical axis.
+      initial_offset: initial camera position in the desired camera frame [m]
+        (negative z: farther from the target).
+      initial_rotation_deg: rotation vector of the initial camera relative to the
+        desired one, in the desired camera frame [deg].
+      duration: episode length [s].
+      camera_rate: vision rate [Hz]; physics_dt: physics step [s].
+      latency_frames: 0, or 1 for a one-frame vision latency.
+      depth_rule: one of :data:`jaxservo.DEPTH_RULES` (``paper``: the paper's).
+      depth_method: ``paper`` (two triplets) or ``refine`` (least squares).
+      rounding, noise_px: integer pixels; Gaussian pixel noise [px].
+      z_const: the ``constant`` rule's depth [m].
+      gain: the vision gain.
+      kp, ki: PI gains of the six joints [N m s/rad], [N m/rad].
+      v_max, w_max_deg: camera twist saturation [m/s], [deg/s].
+      continuity_rate: the continuity term's rate [1/s], or null.
+      settle_px: settling band on the largest vertex pixel error [px].
+      joint_limits: enforce joint limits as constraints (not differentiable)
+        instead of flagging them.
+      compare_rules: also run the same episode under every depth rule (one
+        vmapped batch) and report each rule's settling.
+      seed: PRNG seed of the pixel noise.
+      dtype: float32 or float64.
+    """
+
+    target: Literal["square", "cuboid"] = "square"
+    desired_depth: float = 0.30
+    desired_tilt_deg: tuple[float, float] = (0.0, 0.0)
+    desired_roll_deg: float = 0.0
+    initial_offset: tuple[float, float, float] = (0.03, -0.02, -0.15)
+    initial_rotation_deg: tuple[float, float, float] = (4.0, -6.0, 30.0)
+    duration: float = 20.0
+    camera_rate: float = 30.0
+    physics_dt: float = 0.001
+    latency_frames: int = 0
+    depth_rule: str = "paper"
+    depth_method: Literal["paper", "refine"] = "paper"
+    rounding: bool = True
+    noise_px: float = 0.0
+    z_const: float = 0.3
+    gain: GainConfig = GainConfig()
+    kp: tuple[float, float, float, float, float, float] = (200.0, 200.0, 100.0, 20.0, 20.0, 20.0)
+    ki: tuple[float, float, float, float, float, float] = (2000.0, 2000.0, 1000.0, 200.0, 200.0, 200.0)
+    v_max: float = 0.25
+    w_max_deg: float = 30.0
+    continuity_rate: float | None = None
+    settle_px: float = 1.0
+    joint_limits: bool = False
+    compare_rules: bool = True
+    seed: int = 0
+    dtype: Literal["float32", "float64"] = "float64"
+
+    def check(self, prefix: str = "") -> None:
+        p = prefix
+        require(
+            0.05 <= self.desired_depth <= 1.0,
+            p + "desired_depth",
+            "a depth in [0.05, 1] m",
+            self.desired_depth,
+        )
+        require(self.duration > 0, p + "duration", "a positive duration [s]", self.duration)
+        require(0 < self.physics_dt <= 0.01, p + "physics_dt", "a time step in (0, 0.01] s", self.physics_dt)
+        require(
+            0 < self.camera_rate <= 0.5 / self.physics_dt,
+            p + "camera_rate",
+            f"a rate in (0, {0.5 / self.physics_dt:g}] Hz (at most half the physics rate)",
+            self.camera_rate,
+        )
+        require(self.latency_frames in (0, 1), p + "latency_frames", "0 or 1", self.latency_frames)
+        require(
+            self.depth_rule in DEPTH_RULES,
+            p + "depth_rule",
+            "one of " + ", ".join(DEPTH_RULES),
+            self.depth_rule,
+        )
+        require(self.noise_px >= 0, p + "noise_px", "a noise level >= 0 px", self.noise_px)
+        require(self.z_const > 0, p + "z_const", "a positive depth [m]", self.z_const)
+        for name in ("kp", "ki"):
+            for i, g in enumerate(getattr(self, name)):
+                require(g > 0, f"{p}{name}[{i}]", "a positive gain", g)
+        require(self.v_max > 0, p + "v_max", "a positive speed [m/s]", self.v_max)
+        require(self.w_max_deg > 0, p + "w_max_deg", "a positive rate [deg/s]", self.w_max_deg)
+        require(
+            self.continuity_rate is None or self.continuity_rate > 0,
+            p + "continuity_rate",
+            "a positive rate or null",
+            self.continuity_rate,
+        )
+        require(self.settle_px > 0, p + "settle_px", "a positive band [px]", self.settle_px)
+        self.gain.check(p + "gain.")
+
+    def settings(self) -> ArmSettings:
+        return ArmSettings(
+            camera_rate=self.camera_rate,
+            latency_frames=self.latency_frames,
+            v_max=self.v_max,
+            w_max=math.radians(self.w_max_deg),
+            continuity_rate=self.continuity_rate,
+            depth_method=self.depth_method,
+            settle_px=self.settle_px,
+        )
+
+    def frames(self, arm: Arm) -> int:
+        n = self.settings().steps_per_frame(arm.dt)
+        return int(math.ceil(self.duration / (n * arm.dt)))
+
+
+class Scenario(NamedTuple):
+    """A scenario built from a :class:`RunConfig`."""
+
+    arm: Arm
+    target: Target
+    episode: ArmEpisode
+    q_star: jax.Array  # (nv,) desired joint angles [rad]
+    R_w_c_star: jax.Array  # desired camera pose
+    t_w_c_star: jax.Array
+
+
+def _image(camera: Camera, p_w, R_w_c, t_w_c, rounding: bool):
+    p_c = (p_w - t_w_c[None, :]) @ R_w_c
+    uv = project(camera, p_c)
+    return (quantize(uv) if rounding else uv), p_c[:, 2], bool(jnp.all(in_view(camera, p_c)))
+
+
+def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
+    """The arm, target and episode of ``cfg``; poses that cannot be reached or
+    from which the target is not in view raise :class:`ConfigError`."""
+    if arm is None:
+        arm = make_arm(load_mj_model(joint_limits=cfg.joint_limits, timestep=cfg.physics_dt))
+    dtype = arm.q_min.dtype
+    f = lambda x: jnp.asarray(x, dtype)
+    idx, p_o, face = target_face(cfg.target)
+    p_o = f(p_o)
+    R_w_o, t_w_o = arm.R_w_o[idx], arm.t_w_o[idx]
+    p_w = transform_points(R_w_o, t_w_o, p_o)
+    R_s, t_s = look_at(
+        t_w_o,
+        R_w_o,
+        f(cfg.desired_depth),
+        f(np.deg2rad(cfg.desired_tilt_deg)),
+        f(np.deg2rad(cfg.desired_roll_deg)),
+    )
+    q_star, ok, err = solve_ik(arm, R_s, t_s, f(HOME_Q))
+    if not bool(ok):
+        raise ConfigError(
+            "desired_depth",
+            "a desired camera pose the arm reaches within its joint ranges",
+            f"IK error {float(err):.2g}",
+        )
+    uv_star, z_star, visible = _image(arm.camera, p_w, R_s, t_s, cfg.rounding)
+    if not visible:
+        raise ConfigError(
+            "desired_tilt_deg", "a desired pose from which the target is in view", cfg.desired_tilt_deg
+        )
+    R_off = so3_exp(f(np.deg2rad(cfg.initial_rotation_deg)))
+    R_0, t_0 = R_s @ R_off, t_s + R_s @ f(cfg.initial_offset)
+    q0, ok, err = solve_ik(arm, R_0, t_0, q_star)
+    if not bool(ok):
+        raise ConfigError(
+            "initial_offset",
+            "an initial camera pose the arm reaches within its joint ranges",
+            f"IK error {float(err):.2g}",
+        )
+    if not _image(arm.camera, p_w, R_0, t_0, False)[2]:
+        raise ConfigError(
+            "initial_offset",
+            "an initial pose from which the target's four vertices are in view",
+            cfg.initial_offset,
+        )
+    episode = ArmEpisode(
+        q0=q0,
+        R_w_o=R_w_o,
+        t_w_o=t_w_o,
+        uv_star=uv_star,
+        z_star=z_star,
+        rule=rule_index(cfg.depth_rule),
+        gain=jax.tree.map(f, cfg.gain.gain()),
+        pi=PIGains(f(cfg.kp), f(cfg.ki)),
+        noise_px=f(cfg.noise_px),
+        rounding=jnp.asarray(cfg.rounding),
+        z_const=f(cfg.z_const),
+        camera_model=arm.camera,
+        face_model=jax.tree.map(f, face),
+        R_f_c_model=arm.R_f_c,
+        t_f_c_model=arm.t_f_c,
+    )
+    return Scenario(arm, Target(p_o, face), episode, q_star, R_s, t_s)
+
+
+def episodes_from(sc: Scenario, offsets: jax.Array, rotations: jax.Array):
+    """A batch of the scenario's episode from other initial camera poses.
+
+    ``offsets`` (n, 3) [m] and ``rotations`` (n, 3) [rad] (rotation vectors) place
+    the initial camera relative to the desired one, in the desired camera frame
+    (as ``RunConfig.initial_offset`` and ``initial_rotation_deg``). Joint angles
+    come from :func:`jaxservo.arm.solve_ik` (vmapped, seeded at the desired
+    configuration). Returns ``(episodes, ok)``: ``ok`` (n,) says the pose was
+    reached within the joint ranges and all four vertices are in view.
+    """
+    arm, R_s, t_s = sc.arm, sc.R_w_c_star, sc.t_w_c_star
+    p_w = transform_points(sc.episode.R_w_o, sc.episode.t_w_o, sc.target.p_o)
+
+    def one(offset, rotation):
+        R_0 = R_s @ so3_exp(rotation)
+        t_0 = t_s + R_s @ offset
+        q0, ok, _ = solve_ik(arm, R_0, t_0, sc.q_star)
+        p_c = (p_w - t_0[None, :]) @ R_0
+        return q0, ok & jnp.all(in_view(arm.camera, p_c))
+
+    q0, ok = jax.vmap(one)(offsets, rotations)
+    n = offsets.shape[0]
+    eps = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), sc.episode)
+    return eps._replace(q0=q0), ok
+
+
+def velocity_settling_time(t, v_ee, *, v_tol: float = 1e-3, w_tol: float = 1e-2) -> float:
+    """Time [s] from which the end-effector's speed stays below ``v_tol`` [m/s] and
+    its angular speed below ``w_tol`` [rad/s] (``inf`` if it never does)."""
+    moving = (np.linalg.norm(v_ee[:, :3], axis=1) > v_tol) | (np.linalg.norm(v_ee[:, 3:], axis=1) > w_tol)
+    if moving[-1]:
+        return math.inf
+    idx = np.nonzero(moving)[0]
+    return float(t[idx[-1] + 1]) if idx.size else 0.0
+
+
+def summarize(r: ArmRollout, arm: Arm, frame_dt: float) -> dict:
+    """The run's numbers (see ``summary.json``) from one episode's rollout (numpy)."""
+    h = r.history
+    rel = np.abs(h.z_est - h.z_true) / h.z_true
+    tau_peak = h.tau_peak.max(axis=0)
+    return {
+        "final_pixel_error_px": float(r.final_pixel_error),
+        "settled": bool(r.settled),
+        "settling_time_s": float(r.settling_time),
+        "velocity_settling_time_s": velocity_settling_time(h.t, h.v_ee),
+        "initial_pixel_error_px": float(h.pixel_error[0]),
+        "peak_camera_speed_m_s": float(np.linalg.norm(h.v_c[:, :3], axis=1).max()),
+        "peak_camera_rate_deg_s": float(np.degrees(np.linalg.norm(h.v_c[:, 3:], axis=1).max())),
+        "peak_ee_speed_m_s": float(np.linalg.norm(h.v_ee[:, :3], axis=1).max()),
+        "peak_ee_rate_deg_s": float(np.degrees(np.linalg.norm(h.v_ee[:, 3:], axis=1).max())),
+        "peak_torque_Nm": tau_peak.tolist(),
+        "peak_torque_fraction_of_limit": (tau_peak / np.asarray(arm.tau_max)).tolist(),
+        "torque_saturated_fraction": float(r.saturation),
+        "depth_error": {
+            "relative_rms": float(np.sqrt(np.mean(rel**2))),
+            "relative_max": float(rel.max()),
+            "relative_final": float(rel[-1].max()),
+            "relative_p95": float(np.percentile(rel, 95)),
+            "invalid_frames": int((~h.z_valid).sum()),
+        },
+        "flags": {
+            "left_image": bool(r.left_image),
+            "joint_limit": bool(r.joint_limit),
+            "singular": bool(r.singular),
+        },
+        "min_manipulability": float(h.manipulability.min()),
+    }
+
+
+def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: None):
+    """Run ``cfg``: returns ``(summary dict, rollout of the configured episode as
+    numpy arrays)``. With ``compare_rules`` the episode runs once per depth rule
+    in one vmapped batch, and ``summary["rules"]`` reports each."""
+    t0 = time.perf_counter()
+    sc = build_scenario(cfg)
+    settings = cfg.settings()
+    frames = cfg.frames(sc.arm)
+    n = settings.steps_per_frame(sc.arm.dt)
+    rules = DEPTH_RULES if cfg.compare_rules else (cfg.depth_rule,)
+    eps = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(rules),) + jnp.shape(x)), sc.episode)
+    eps = eps._replace(rule=jnp.asarray([DEPTH_RULES.index(r) for r in rules], jnp.int32))
+    key = jax.random.key(cfg.seed)
+    fn = jax.jit(jax.vmap(lambda ep: rollout(sc.arm, sc.target, ep, key, frames=frames, settings=settings)))
+    progress(f"compiling the rollout ({len(rules)} episode(s), {frames} frames x {n} physics steps)")
+    t1 = time.perf_counter()
+    compiled = fn.lower(eps).compile()
+    t2 = time.perf_counter()
+    progress(f"compiled in {t2 - t1:.1f} s; running")
+    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(eps)))
+    t3 = time.perf_counter()
+    progress(f"ran {len(rules) * frames * n} physics steps in {t3 - t2:.2f} s")
+    pick = lambda i: jax.tree.map(lambda x: x[i], out)
+    main = pick(rules.index(cfg.depth_rule))
+    summary = {
+        "scenario": {
+            "camera_rate_effective_hz": 1.0 / (n * sc.arm.dt),
+            "steps_per_frame": n,
+            "image_size_px": [sc.arm.camera.width, sc.arm.camera.height],
+            "frames": frames,
+            "physics_dt_s": sc.arm.dt,
+            "q0_rad": np.asarray(sc.episode.q0).tolist(),
+            "q_star_rad": np.asarray(sc.q_star).tolist(),
+            "uv_star_px": np.asarray(sc.episode.uv_star).tolist(),
+            "z_star_m": np.asarray(sc.episode.z_star).tolist(),
+        },
+        **summarize(main, sc.arm, n * sc.arm.dt),
+        "paper_settling_time_s": 15.0,
+        "timing_s": {"setup": t1 - t0, "compile": t2 - t1, "run": t3 - t2},
+    }
+    if cfg.compare_rules:
+        summary["rules"] = {
+            r: {
+                k: v
+                for k, v in summarize(pick(i), sc.arm, n * sc.arm.dt).items()
+                if k
+                in (
+                    "settled",
+                    "settling_time_s",
+                    "velocity_settling_time_s",
+                    "final_pixel_error_px",
+                    "flags",
+                    "depth_error",
+                )
+            }
+            for i, r in enumerate(rules)
+        }
+    return summary, main
+
+
+def format_summary(summary: dict) -> str:
+    """A short text table of a run's summary."""
+    s = summary
+    lines = [
+        f"camera {s['scenario']['camera_rate_effective_hz']:.2f} Hz, {s['scenario']['steps_per_frame']} physics steps per frame",
+        f"pixel error: {s['initial_pixel_error_px']:.1f} px -> {s['final_pixel_error_px']:.2f} px"
+        f" (settled: {s['settled']}, in {s['settling_time_s']:.2f} s; end-effector at rest after"
+        f" {s['velocity_settling_time_s']:.2f} s; paper: about {s['paper_settling_time_s']:.0f} s)",
+        f"peak end-effector speed {s['peak_ee_speed_m_s'] * 1000:.1f} mm/s, rate {s['peak_ee_rate_deg_s']:.1f} deg/s",
+        "peak torques [N m]: " + ", ".join(f"{t:.1f}" for t in s["peak_torque_Nm"]),
+        f"depth error (relative): rms {s['depth_error']['relative_rms'] * 100:.3f} %,"
+        f" max {s['depth_error']['relative_max'] * 100:.3f} %",
+        "flags: " + ", ".join(f"{k}={v}" for k, v in s["flags"].items()),
+    ]
+    if "rules" in s:
+        lines.append(
+            f"{'rule':10s} {'settled':>8s} {'t_settle [s]':>12s} {'t_rest [s]':>11s} {'final [px]':>10s}"
+        )
+        for r, v in s["rules"].items():
+            lines.append(
+                f"{r:10s} {v['settled']!s:>8s} {v['settling_time_s']:12.2f} {v['velocity_settling_time_s']:11.2f}"
+                f" {v['final_pixel_error_px']:10.2f}"
+            )
+    return "\n".join(lines)
