@@ -151,7 +151,6 @@ class RunConfig:
     def settings(self) -> ArmSettings:
         return ArmSettings(
             camera_rate=self.camera_rate,
-            latency_frames=self.latency_frames,
             v_max=self.v_max,
             w_max=math.radians(self.w_max_deg),
             continuity_rate=self.continuity_rate,
@@ -181,6 +180,10 @@ def _image(camera: Camera, p_w, R_w_c, t_w_c, rounding: bool):
     return (quantize(uv) if rounding else uv), p_c[:, 2], bool(jnp.all(in_view(camera, p_c)))
 
 
+#: Compiled once per process and arm structure, shared by every scenario built.
+_solve_ik = jax.jit(solve_ik, static_argnames=("iterations", "tol"))
+
+
 def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
     """The arm, target and episode of ``cfg``; poses that cannot be reached or
     from which the target is not in view raise :class:`ConfigError`."""
@@ -199,7 +202,7 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         f(np.deg2rad(cfg.desired_tilt_deg)),
         f(np.deg2rad(cfg.desired_roll_deg)),
     )
-    q_star, ok, err = solve_ik(arm, R_s, t_s, f(HOME_Q))
+    q_star, ok, err = _solve_ik(arm, R_s, t_s, f(HOME_Q))
     if not bool(ok):
         raise ConfigError(
             "desired_depth",
@@ -213,7 +216,7 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         )
     R_off = so3_exp(f(np.deg2rad(cfg.initial_rotation_deg)))
     R_0, t_0 = R_s @ R_off, t_s + R_s @ f(cfg.initial_offset)
-    q0, ok, err = solve_ik(arm, R_0, t_0, q_star)
+    q0, ok, err = _solve_ik(arm, R_0, t_0, q_star)
     if not bool(ok):
         raise ConfigError(
             "initial_offset",
@@ -238,12 +241,13 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         noise_px=f(cfg.noise_px),
         rounding=jnp.asarray(cfg.rounding),
         z_const=f(cfg.z_const),
+        latency=jnp.asarray(cfg.latency_frames == 1),
         camera_model=arm.camera,
         face_model=jax.tree.map(f, face),
         R_f_c_model=arm.R_f_c,
         t_f_c_model=arm.t_f_c,
     )
-    return Scenario(arm, Target(p_o, face), episode, q_star, R_s, t_s)
+    return Scenario(arm, Target(p_o, jax.tree.map(f, face)), episode, q_star, R_s, t_s)
 
 
 def episodes_from(sc: Scenario, offsets: jax.Array, rotations: jax.Array):

@@ -5,7 +5,7 @@ loop in torque mode at the physics rate.
 Each camera frame (every ``round(1 / (camera_rate dt))`` physics steps):
 
 1. the true camera pose from the MJX kinematics projects the target's vertices
-   (rounding and noise optional); with ``latency_frames = 1`` the controller
+   (rounding and noise optional); with ``episode.latency`` the controller
    sees the previous frame's measurement;
 2. the controller's model (its intrinsics, face and hand-eye transform, which
    may be wrong) estimates the depths, builds ``L_hat`` under a depth rule and
@@ -55,7 +55,6 @@ class ArmSettings(NamedTuple):
     Attributes:
       camera_rate: vision rate [Hz]; a frame lasts ``round(1 / (rate dt))``
         physics steps (30 Hz at 1 kHz: 33 steps, an effective 30.3 Hz).
-      latency_frames: 0, or 1 to apply each image's command one frame late.
       rcond, v_max, w_max, continuity_rate, pinv_method, depth_method: the
         vision law, as in :class:`jaxservo.ServoSettings`.
       w0, damping_max: damped inverse of the camera Jacobian; damping starts
@@ -65,7 +64,6 @@ class ArmSettings(NamedTuple):
     """
 
     camera_rate: float = 30.0
-    latency_frames: int = 0
     rcond: float = 1e-6
     v_max: float = 0.25
     w_max: float = 0.5
@@ -98,6 +96,8 @@ class ArmEpisode(NamedTuple):
       pi: the inner loop's gains.
       noise_px, rounding, z_const: measurement noise [px], integer pixels, the
         ``constant`` rule's depth [m].
+      latency: () bool, the controller acts on the previous frame's image (a
+        one-frame vision latency).
       camera_model, face_model, R_f_c_model, t_f_c_model: what the controller
         believes (intrinsics, face, hand-eye); equal to the truth for a perfect model.
     """
@@ -113,6 +113,7 @@ class ArmEpisode(NamedTuple):
     noise_px: Array
     rounding: Array
     z_const: Array
+    latency: Array
     camera_model: Camera
     face_model: Rectangle
     R_f_c_model: Array
@@ -237,9 +238,8 @@ def vision_step(
 
     Returns ``(qd_ref (nv,), v_c (6,), z_est (4,), z_valid, manipulability, state)``.
     """
-    if settings.latency_frames not in (0, 1):
-        raise ValueError(f"latency_frames must be 0 or 1, got {settings.latency_frames}")
-    uv_used, z_used = (state.uv_held, state.z_held) if settings.latency_frames else (uv, z_true)
+    uv_used = jnp.where(episode.latency, state.uv_held, uv)
+    z_used = jnp.where(episode.latency, state.z_held, z_true)
     e, L_hat, z_est, valid = vision_law(episode, settings, uv_used, z_used)
     v_c, ctrl = _controller(episode, settings).step(L_hat, e, state.ctrl, frame_dt)
     qd_ref, w = joint_velocity(J_c, v_c, w0=settings.w0, damping_max=settings.damping_max)

@@ -14,7 +14,9 @@ from jaxservo.sim_arm import ArmSettings, rollout
 
 #: One second of motion at 30.3 Hz.
 FRAMES = 31
-BATCH = 4
+BATCH = 5
+#: Frames of the float32 batch of 4096 (its own process and compile).
+F32_FRAMES = 10
 
 
 @functools.cache

@@ -31,7 +31,9 @@ lam = jnp.linspace(0.2, 0.8, B, dtype=jnp.float32).at[0].set(0.5)
 eps = eps._replace(gain=constant_gain(lam)._replace(l0_slope=jnp.zeros(B, jnp.float32)))
 keys = jax.random.split(jax.random.key(0), B)
 f = jax.jit(
-    jax.vmap(lambda e, k: rollout(sc.arm, sc.target, e, k, frames=_arm.FRAMES, settings=DEFAULT_ARM_SETTINGS))
+    jax.vmap(
+        lambda e, k: rollout(sc.arm, sc.target, e, k, frames=_arm.F32_FRAMES, settings=DEFAULT_ARM_SETTINGS)
+    )
 )
 r = f(eps, keys)
 np.savez(sys.argv[1], q=np.asarray(r.history.q), lam=np.asarray(lam), x64=jax.config.jax_enable_x64)

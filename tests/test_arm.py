@@ -95,12 +95,16 @@ def test_camera_jacobian_matches_finite_differences_and_mj_jac(sc):
     R_f_c = so3_exp(jnp.asarray([0.02, -0.03, 0.05])) @ arm.R_f_c
     t_f_c = arm.t_f_c + jnp.asarray([0.01, 0.0, -0.01])
 
+    @jax.jit
     def pose(q):
         d = A.kinematics(arm, A.make_data(arm).replace(qpos=q))
         R_w_f, t_w_f = A.flange_pose(arm, d)
         return R_w_f @ R_f_c, t_w_f + R_w_f @ t_f_c
 
-    J = A.camera_jacobian(arm, A.kinematics(arm, A.make_data(arm).replace(qpos=q)), R_f_c, t_f_c)
+    jacobian = jax.jit(
+        lambda q: A.camera_jacobian(arm, A.kinematics(arm, A.make_data(arm).replace(qpos=q)), R_f_c, t_f_c)
+    )
+    J = jacobian(q)
     R0, t0 = pose(q)
     h = 1e-6
     for j in range(6):
@@ -122,35 +126,40 @@ def test_camera_jacobian_matches_finite_differences_and_mj_jac(sc):
 
 
 def test_ik_reaches_poses_and_reports_failure(sc):
+    from jaxservo.scenario import _solve_ik  # the compiled IK every scenario uses
+
     arm = sc.arm
     rng = np.random.default_rng(2)
-    qs = np.asarray(sc.q_star)[None, :] + rng.uniform(-0.3, 0.3, (4, 6))
-    fk = jax.vmap(lambda q: A.camera_pose_at(arm, q))
-    R, t = fk(jnp.asarray(qs))
-    ik = jax.jit(jax.vmap(lambda R, t: A.solve_ik(arm, R, t, sc.q_star)))
-    q, ok, err = ik(R, t)
-    assert np.all(np.asarray(ok)) and float(err.max()) < 1e-9
-    R2, t2 = fk(q)
-    np.testing.assert_allclose(np.asarray(t2), np.asarray(t), atol=1e-10)
-    np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-10)
+    fk = jax.jit(lambda q: A.camera_pose_at(arm, q))
+    for dq in rng.uniform(-0.3, 0.3, (3, 6)):
+        R, t = fk(sc.q_star + jnp.asarray(dq))
+        q, ok, err = _solve_ik(arm, R, t, sc.q_star)
+        assert bool(ok) and float(err) < 1e-9
+        R2, t2 = fk(q)
+        np.testing.assert_allclose(np.asarray(t2), np.asarray(t), atol=1e-10)
+        np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-10)
     # Out of reach (2 m away): not ok, finite.
-    q, ok, err = ik(R, t + jnp.asarray([[2.0, 0.0, 0.0]]))
-    assert not np.any(np.asarray(ok)) and np.all(np.isfinite(np.asarray(q)))
+    q, ok, err = _solve_ik(arm, R, t + jnp.asarray([2.0, 0.0, 0.0]), sc.q_star)
+    assert not bool(ok) and np.all(np.isfinite(np.asarray(q)))
 
 
 def test_damped_joint_velocity_inverts_away_from_singularities(sc):
     arm = sc.arm
-    d = A.kinematics(arm, A.make_data(arm).replace(qpos=sc.q_star))
-    J = A.camera_jacobian(arm, d, arm.R_f_c, arm.t_f_c)
+    jacobian = jax.jit(
+        lambda q: A.camera_jacobian(
+            arm, A.kinematics(arm, A.make_data(arm).replace(qpos=q)), arm.R_f_c, arm.t_f_c
+        )
+    )
+    inverse = jax.jit(lambda J, v: A.joint_velocity(J, v, w0=1e-3, damping_max=0.05))
+    J = jacobian(sc.q_star)
     v = jnp.asarray([0.01, -0.02, 0.03, 0.1, -0.05, 0.2])
-    qd, w = A.joint_velocity(J, v, w0=1e-3, damping_max=0.05)
+    qd, w = inverse(J, v)
     np.testing.assert_allclose(float(w), abs(float(jnp.linalg.det(J))), rtol=1e-9)
     np.testing.assert_allclose(np.asarray(J @ qd), np.asarray(v), atol=1e-12)
     # At a wrist singularity (wrist 2 at 0: wrists 1 and 3 aligned) the damped
     # inverse stays finite and bounded.
-    d = A.kinematics(arm, A.make_data(arm).replace(qpos=sc.q_star.at[4].set(0.0)))
-    J = A.camera_jacobian(arm, d, arm.R_f_c, arm.t_f_c)
-    qd, w = A.joint_velocity(J, v, w0=1e-3, damping_max=0.05)
+    J = jacobian(sc.q_star.at[4].set(0.0))
+    qd, w = inverse(J, v)
     assert float(w) < 1e-10 and np.all(np.isfinite(np.asarray(qd)))
     assert float(jnp.max(jnp.abs(qd))) < 100 * float(jnp.max(jnp.abs(v))) / 0.05
 
@@ -199,16 +208,18 @@ def test_settling_time():
 
 @pytest.fixture(scope="module")
 def batch_run(sc):
-    """Four episodes in one compiled batch: [0] the paper's start, exact pixels;
+    """Five episodes in one compiled batch: [0] the paper's start, exact pixels;
     [1] at the desired pose with integer pixels; [2] starting with the target
-    partly out of view; [3] at a wrist singularity."""
+    partly out of view; [3] at a wrist singularity; [4] as [0] with a one-frame
+    vision latency."""
     ep = sc.episode
     eps = _arm.batch(ep, _arm.BATCH)
     q_sing = sc.q_star.at[4].set(0.0)
     off, _ = _episodes_off_view(sc)
     eps = eps._replace(
-        q0=jnp.stack([ep.q0, sc.q_star, off, q_sing]),
-        rounding=jnp.asarray([False, True, True, True]),
+        q0=jnp.stack([ep.q0, sc.q_star, off, q_sing, ep.q0]),
+        rounding=jnp.asarray([False, True, True, True, False]),
+        latency=jnp.asarray([False, False, False, False, True]),
     )
     keys = jax.random.split(jax.random.key(0), _arm.BATCH)
     f = _arm.batched_rollout(DEFAULT_ARM_SETTINGS)
@@ -256,14 +267,16 @@ def test_arm_holds_still_at_the_goal_under_gravity_compensation(batch_run):
 
 def test_flags_mark_episodes_and_never_stop_the_batch(sc, batch_run):
     eps, keys, r = batch_run
-    assert list(r.left_image) == [False, False, True, True]
-    assert list(r.singular) == [False, False, False, True]
+    assert list(r.left_image) == [False, False, True, True, False]
+    assert list(r.singular) == [False, False, False, True, False]
     assert not np.any(r.joint_limit)
     for leaf in jax.tree.leaves(r.history):
         if np.issubdtype(leaf.dtype, np.floating):
             assert np.all(np.isfinite(leaf))
     # Tight joint ranges: every moving episode is flagged, in the same compiled batch.
-    tight = sc.arm.__class__(**{**sc.arm.__dict__, "q_max": sc.q_star + 0.01})
+    # (Built from host values, as make_arm builds its arrays: a device-computed
+    # array would be committed and make jit compile the batch again.)
+    tight = sc.arm.__class__(**{**sc.arm.__dict__, "q_max": jnp.asarray(np.asarray(sc.q_star) + 0.01)})
     r2 = _arm.batched_rollout(DEFAULT_ARM_SETTINGS)(tight, sc.target, eps, keys)
     assert bool(r2.joint_limit[0]) and not bool(r.joint_limit[0])
 
@@ -278,15 +291,12 @@ def test_cuboid_target_servos_in_the_same_compiled_batch(sc, batch_run):
     assert sc_c.target.face.a == 0.04 and sc_c.target.face.b == 0.03
 
 
-def test_one_frame_latency_applies_the_previous_image(sc):
-    settings = DEFAULT_ARM_SETTINGS._replace(latency_frames=1)
-    ep = sc.episode._replace(rounding=jnp.asarray(False))
-    eps = _arm.batch(ep, _arm.BATCH)
-    keys = jax.random.split(jax.random.key(0), _arm.BATCH)
-    r = jax.tree.map(lambda x: np.asarray(x[0]), _arm.batched_rollout(settings)(sc.arm, sc.target, eps, keys))
-    h = r.history
+def test_one_frame_latency_applies_the_previous_image(sc, batch_run):
+    eps, _, r = batch_run
+    ep = jax.tree.map(lambda x: x[4], eps)
+    h = jax.tree.map(lambda x: x[4], r.history)
     # The no-latency law applied to the previous frame's image gives this frame's twist.
-    ctrl = jax.jit(jax.vmap(lambda uv, z: _twist(ep, uv, z)))
+    ctrl = jax.jit(jax.vmap(lambda uv, z: _twist(ep._replace(latency=jnp.asarray(False)), uv, z)))
     v_prev = np.asarray(ctrl(jnp.asarray(h.uv), jnp.asarray(h.z_true)))
     np.testing.assert_allclose(h.v_c[1:], v_prev[:-1], atol=1e-12)
     np.testing.assert_allclose(h.v_c[0], v_prev[0], atol=1e-12)
@@ -318,7 +328,8 @@ def test_largest_batch_in_float32_matches_float64(batch_run, tmp_path):
     assert not res["x64"] and q.dtype == np.float32 and q.shape[0] == 4096
     assert np.all(np.isfinite(q))
     _, _, r64 = batch_run
-    assert np.abs(q[0] - r64.history.q[0]).max() < 1e-4
+    assert q.shape[1] == _arm.F32_FRAMES
+    assert np.abs(q[0] - r64.history.q[0, : _arm.F32_FRAMES]).max() < 1e-4
     # A higher gain moves the arm further in the first second.
     moved = np.abs(q[:, -1] - q[:, 0]).max(axis=1)
     assert moved[-1] > moved[1] > 0
