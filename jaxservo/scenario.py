@@ -12,6 +12,7 @@ are the caller's (``plots``, ``io``, ``cli``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -184,6 +185,18 @@ def _image(camera: Camera, p_w, R_w_c, t_w_c, rounding: bool):
 _solve_ik = jax.jit(solve_ik, static_argnames=("iterations", "tol"))
 
 
+@functools.partial(jax.jit, static_argnames=("frames", "settings"))
+def rollout_batch(
+    arm: Arm, target: Target, episodes: ArmEpisode, keys: jax.Array, *, frames: int, settings: ArmSettings
+):
+    """:func:`jaxservo.sim_arm.rollout` over a batch of episodes and keys (leading
+    axis), compiled once per (shapes, ``frames``, ``settings``): the arm and the
+    target are arguments, not constants, so every scenario of the same shapes
+    shares one executable (and the persistent compilation cache)."""
+    one = lambda ep, k: rollout(arm, target, ep, k, frames=frames, settings=settings)
+    return jax.vmap(one)(episodes, keys)
+
+
 def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
     """The arm, target and episode of ``cfg``; poses that cannot be reached or
     from which the target is not in view raise :class:`ConfigError`."""
@@ -333,13 +346,13 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     eps = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(rules),) + jnp.shape(x)), sc.episode)
     eps = eps._replace(rule=jnp.asarray([DEPTH_RULES.index(r) for r in rules], jnp.int32))
     key = jax.random.key(cfg.seed)
-    fn = jax.jit(jax.vmap(lambda ep: rollout(sc.arm, sc.target, ep, key, frames=frames, settings=settings)))
+    keys = jax.vmap(lambda _: key)(jnp.arange(len(rules)))  # the same noise for every rule
     progress(f"compiling the rollout ({len(rules)} episode(s), {frames} frames x {n} physics steps)")
     t1 = time.perf_counter()
-    compiled = fn.lower(eps).compile()
+    compiled = rollout_batch.lower(sc.arm, sc.target, eps, keys, frames=frames, settings=settings).compile()
     t2 = time.perf_counter()
     progress(f"compiled in {t2 - t1:.1f} s; running")
-    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(eps)))
+    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(sc.arm, sc.target, eps, keys)))
     t3 = time.perf_counter()
     progress(f"ran {len(rules) * frames * n} physics steps in {t3 - t2:.2f} s")
     pick = lambda i: jax.tree.map(lambda x: x[i], out)

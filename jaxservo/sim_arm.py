@@ -22,6 +22,7 @@ singularity are flagged; nothing stops the batch.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -66,7 +67,7 @@ class ArmSettings(NamedTuple):
     camera_rate: float = 30.0
     rcond: float = 1e-6
     v_max: float = 0.25
-    w_max: float = 0.5
+    w_max: float = math.radians(30.0)
     continuity_rate: float | None = None
     pinv_method: str = "svd"
     depth_method: str = "paper"

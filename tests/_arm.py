@@ -9,12 +9,16 @@ import jax.numpy as jnp
 
 from jaxservo import arm_c
 from jaxservo.arm import load_mj_model, make_arm
-from jaxservo.scenario import RunConfig, build_scenario
-from jaxservo.sim_arm import ArmSettings, rollout
+from jaxservo.scenario import RunConfig, build_scenario, rollout_batch
+from jaxservo.sim_arm import ArmSettings
 
+#: The default run's settings, frames (20 s) and batch (its six depth rules):
+#: the tests' batch shares the compiled rollout of ``jaxservo run``.
+SETTINGS = RunConfig().settings()
+FRAMES = 607
+BATCH = 6
 #: One second of motion at 30.3 Hz.
-FRAMES = 31
-BATCH = 5
+SECOND = 31
 #: Frames of the float32 batch of 4096 (its own process and compile).
 F32_FRAMES = 10
 
@@ -32,15 +36,13 @@ def scenario(dtype=jnp.float64, target: str = "square"):
 
 
 @functools.cache
-def batched_rollout(settings: ArmSettings, frames: int = FRAMES, dtype=jnp.float64):
-    """``jit(vmap(rollout))`` over (episodes, keys), the arm and target as arguments:
-    ``f(arm, target, episodes, keys)``."""
-    f = lambda arm, target, ep, k: rollout(arm, target, ep, k, frames=frames, settings=settings)
-    return jax.jit(jax.vmap(f, in_axes=(None, None, 0, 0)))
+def batched_rollout(settings: ArmSettings = SETTINGS, frames: int = FRAMES):
+    """``f(arm, target, episodes, keys)``: :func:`jaxservo.scenario.rollout_batch`."""
+    return lambda arm, target, ep, k: rollout_batch(arm, target, ep, k, frames=frames, settings=settings)
 
 
 @functools.cache
-def c_controller(settings: ArmSettings, dtype=jnp.float64):
+def c_controller(settings: ArmSettings = SETTINGS, dtype=jnp.float64):
     _, sc = scenario(dtype)
     return arm_c.c_controller(sc.arm, sc.target, settings)
 

@@ -20,7 +20,7 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAXSERVO_JAX_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 from jaxservo.ibvs import constant_gain  # noqa: E402
-from jaxservo.sim_arm import DEFAULT_ARM_SETTINGS, rollout  # noqa: E402
+from jaxservo.scenario import rollout_batch  # noqa: E402
 from tests import _arm  # noqa: E402
 
 B = 4096
@@ -30,10 +30,5 @@ eps = _arm.batch(sc.episode._replace(rounding=jnp.asarray(False)), B)
 lam = jnp.linspace(0.2, 0.8, B, dtype=jnp.float32).at[0].set(0.5)
 eps = eps._replace(gain=constant_gain(lam)._replace(l0_slope=jnp.zeros(B, jnp.float32)))
 keys = jax.random.split(jax.random.key(0), B)
-f = jax.jit(
-    jax.vmap(
-        lambda e, k: rollout(sc.arm, sc.target, e, k, frames=_arm.F32_FRAMES, settings=DEFAULT_ARM_SETTINGS)
-    )
-)
-r = f(eps, keys)
+r = rollout_batch(sc.arm, sc.target, eps, keys, frames=_arm.F32_FRAMES, settings=_arm.SETTINGS)
 np.savez(sys.argv[1], q=np.asarray(r.history.q), lam=np.asarray(lam), x64=jax.config.jax_enable_x64)

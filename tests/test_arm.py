@@ -16,7 +16,7 @@ from mujoco import mjx
 from jaxservo import arm as A
 from jaxservo import arm_c
 from jaxservo.joint_control import PIGains, PIState, pi_torque
-from jaxservo.sim_arm import DEFAULT_ARM_SETTINGS, ArmSettings, settling, vision_law
+from jaxservo.sim_arm import ArmSettings, settling, vision_law
 from jaxservo.transforms import so3_exp
 from tests import _arm
 
@@ -208,21 +208,23 @@ def test_settling_time():
 
 @pytest.fixture(scope="module")
 def batch_run(sc):
-    """Five episodes in one compiled batch: [0] the paper's start, exact pixels;
-    [1] at the desired pose with integer pixels; [2] starting with the target
-    partly out of view; [3] at a wrist singularity; [4] as [0] with a one-frame
-    vision latency."""
+    """Six 20 s episodes in one compiled batch (the one ``jaxservo run`` uses):
+    [0] the paper's start, exact pixels; [1] at the desired pose with integer
+    pixels; [2] starting with the target partly out of view; [3] at a wrist
+    singularity; [4] as [0] with a one-frame vision latency; [5] the paper's
+    start with integer pixels and 0.5 px noise."""
     ep = sc.episode
     eps = _arm.batch(ep, _arm.BATCH)
     q_sing = sc.q_star.at[4].set(0.0)
     off, _ = _episodes_off_view(sc)
     eps = eps._replace(
-        q0=jnp.stack([ep.q0, sc.q_star, off, q_sing, ep.q0]),
-        rounding=jnp.asarray([False, True, True, True, False]),
-        latency=jnp.asarray([False, False, False, False, True]),
+        q0=jnp.stack([ep.q0, sc.q_star, off, q_sing, ep.q0, ep.q0]),
+        rounding=jnp.asarray([False, True, True, True, False, True]),
+        latency=jnp.asarray([False, False, False, False, True, False]),
+        noise_px=jnp.asarray([0.0, 0.0, 0.0, 0.0, 0.0, 0.5]),
     )
     keys = jax.random.split(jax.random.key(0), _arm.BATCH)
-    f = _arm.batched_rollout(DEFAULT_ARM_SETTINGS)
+    f = _arm.batched_rollout()
     return eps, keys, jax.tree.map(np.asarray, f(sc.arm, sc.target, eps, keys))
 
 
@@ -238,15 +240,9 @@ def test_mjx_rollout_matches_mujoco_c_over_one_second(sc, batch_run):
     eps, keys, r = batch_run
     ep0 = jax.tree.map(lambda x: x[0], eps)
     h_c = arm_c.rollout_c(
-        _arm.mj_model(),
-        sc.arm,
-        _arm.c_controller(DEFAULT_ARM_SETTINGS),
-        ep0,
-        keys[0],
-        frames=_arm.FRAMES,
-        settings=DEFAULT_ARM_SETTINGS,
+        _arm.mj_model(), sc.arm, _arm.c_controller(), ep0, keys[0], frames=_arm.SECOND, settings=_arm.SETTINGS
     )
-    h = jax.tree.map(lambda x: x[0], r.history)
+    h = jax.tree.map(lambda x: x[0, : _arm.SECOND], r.history)
     assert np.abs(h_c.q[-1] - h_c.q[0]).max() > 0.1  # it moved
     assert np.abs(h.q - h_c.q).max() < MJX_C_TOL_RAD
     assert np.abs(h.qd - h_c.qd).max() < 1e3 * MJX_C_TOL_RAD
@@ -267,9 +263,13 @@ def test_arm_holds_still_at_the_goal_under_gravity_compensation(batch_run):
 
 def test_flags_mark_episodes_and_never_stop_the_batch(sc, batch_run):
     eps, keys, r = batch_run
-    assert list(r.left_image) == [False, False, True, True, False]
-    assert list(r.singular) == [False, False, False, True, False]
+    assert list(r.left_image) == [False, False, True, True, False, False]
+    assert list(r.singular) == [False, False, False, True, False, False]
     assert not np.any(r.joint_limit)
+    # The start at the paper's pose converges with and without latency; with 0.5 px
+    # noise the error ends at the noise level (inside 3 px), not in the 1 px band.
+    assert np.all(r.settled[[0, 4]]) and np.all(r.final_pixel_error[[0, 4]] <= 1.0)
+    assert r.final_pixel_error[5] < 3.0 < 100 * 3.0 < r.history.pixel_error[5, 0]
     for leaf in jax.tree.leaves(r.history):
         if np.issubdtype(leaf.dtype, np.floating):
             assert np.all(np.isfinite(leaf))
@@ -277,7 +277,7 @@ def test_flags_mark_episodes_and_never_stop_the_batch(sc, batch_run):
     # (Built from host values, as make_arm builds its arrays: a device-computed
     # array would be committed and make jit compile the batch again.)
     tight = sc.arm.__class__(**{**sc.arm.__dict__, "q_max": jnp.asarray(np.asarray(sc.q_star) + 0.01)})
-    r2 = _arm.batched_rollout(DEFAULT_ARM_SETTINGS)(tight, sc.target, eps, keys)
+    r2 = _arm.batched_rollout()(tight, sc.target, eps, keys)
     assert bool(r2.joint_limit[0]) and not bool(r.joint_limit[0])
 
 
@@ -285,9 +285,9 @@ def test_cuboid_target_servos_in_the_same_compiled_batch(sc, batch_run):
     _, sc_c = _arm.scenario(target="cuboid")
     eps = _arm.batch(sc_c.episode, _arm.BATCH)
     keys = jax.random.split(jax.random.key(1), _arm.BATCH)
-    r = _arm.batched_rollout(DEFAULT_ARM_SETTINGS)(sc_c.arm, sc_c.target, eps, keys)
-    err = np.asarray(r.history.pixel_error[0])
-    assert not bool(r.left_image[0]) and err[-1] < 0.7 * err[0]  # halfway in one second
+    r = _arm.batched_rollout()(sc_c.arm, sc_c.target, eps, keys)
+    assert not np.any(r.left_image) and np.all(r.settled)
+    assert float(r.final_pixel_error[0]) <= 1.0 < float(r.history.pixel_error[0, 0])
     assert sc_c.target.face.a == 0.04 and sc_c.target.face.b == 0.03
 
 
@@ -306,7 +306,7 @@ def test_one_frame_latency_applies_the_previous_image(sc, batch_run):
 def _twist(ep, uv, z_true):
     from jaxservo.ibvs import ibvs_controller
 
-    s = DEFAULT_ARM_SETTINGS
+    s = _arm.SETTINGS
     e, L_hat, _, _ = vision_law(ep, s, uv, z_true)
     ctrl = ibvs_controller(ep.gain, rcond=s.rcond, v_max=s.v_max, w_max=s.w_max)
     v, _ = ctrl.step(L_hat, e, ctrl.init(L_hat, e), 0.033)
