@@ -313,19 +313,35 @@ def _twist(ep, uv, z_true):
     return v
 
 
+@pytest.fixture(scope="module", autouse=True)
+def f32_job(tmp_path_factory):
+    """The float32 batch of 4096 runs in its own process, started when this module
+    starts so that it overlaps the other tests (XLA keeps about one of the two
+    cores busy here)."""
+    tmp = tmp_path_factory.mktemp("f32")
+    out, log = tmp / "f32.npz", tmp / "stderr.txt"
+    env = {**os.environ, "JAXSERVO_JAX_CACHE": jax.config.jax_compilation_cache_dir, "JAX_ENABLE_X64": "0"}
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tests._f32_rollout", str(out)], env=env, cwd=ROOT, stderr=err
+        )
+    yield proc, out, log
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 @pytest.mark.timeout(500)
-def test_largest_batch_in_float32_matches_float64(batch_run, tmp_path):
+def test_largest_batch_in_float32_matches_float64(batch_run, f32_job):
     """The largest batch the project ships (4096, the benchmark's) in float32 with
     JAX's default configuration (x64 off, its own process), under a timeout: it
     finishes, stays finite, and its nominal episode follows the float64 one."""
-    out = tmp_path / "f32.npz"
-    env = {**os.environ, "JAXSERVO_JAX_CACHE": jax.config.jax_compilation_cache_dir, "JAX_ENABLE_X64": "0"}
-    subprocess.run(
-        [sys.executable, "-m", "tests._f32_rollout", str(out)], check=True, env=env, cwd=ROOT, timeout=480
-    )
-    res = np.load(out)
-    q = res["q"]
-    assert not res["x64"] and q.dtype == np.float32 and q.shape[0] == 4096
+    proc, out, log = f32_job
+    proc.wait(timeout=480)
+    assert proc.returncode == 0, log.read_text()[-3000:]
+    with np.load(out) as res:
+        q, x64 = res["q"], bool(res["x64"])
+    assert not x64 and q.dtype == np.float32 and q.shape[0] == 4096
     assert np.all(np.isfinite(q))
     _, _, r64 = batch_run
     assert q.shape[1] == _arm.F32_FRAMES
