@@ -39,7 +39,7 @@ from jaxservo.arm import (
     make_data,
     mjx_scope,
 )
-from jaxservo.camera import Camera, in_view, normalize, project, quantize
+from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
 from jaxservo.depth import depth_from_face
 from jaxservo.geometry import Rectangle
 from jaxservo.ibvs import ControllerState, Gain, estimated_interaction, ibvs_controller
@@ -195,8 +195,7 @@ def measure(arm: Arm, p_w: Array, episode: ArmEpisode, R_w_c: Array, t_w_c: Arra
     p_c = (p_w - t_w_c[None, :]) @ R_w_c
     uv = project(arm.camera, p_c)
     uv = jnp.where(episode.rounding, quantize(uv), uv)
-    uv = uv + episode.noise_px * jax.random.normal(key, uv.shape, uv.dtype)
-    return uv, p_c[:, 2], jnp.all(in_view(arm.camera, p_c))
+    return pixel_noise(key, uv, episode.noise_px), p_c[:, 2], jnp.all(in_view(arm.camera, p_c))
 
 
 def vision_law(episode: ArmEpisode, settings: ArmSettings, uv: Array, z_true: Array):
@@ -279,12 +278,11 @@ def rollout(
     vs0 = vision_init(episode, settings, uv0, z0)
     pi0 = pi_init(arm.nv, episode.q0.dtype)
 
-    def physics(carry, _):
-        d, pi, qd_ref, tau_peak, n_sat, out = carry
+    def physics(qd_ref, carry):
+        d, pi, tau_peak, n_sat, out = carry
         d, pi, tau, sat = physics_step(arm, d, qd_ref, episode.pi, pi)
         out = out | jnp.any((d.qpos < arm.q_min) | (d.qpos > arm.q_max))
-        carry = (d, pi, qd_ref, jnp.maximum(tau_peak, jnp.abs(tau)), n_sat + jnp.any(sat), out)
-        return carry, None
+        return d, pi, jnp.maximum(tau_peak, jnp.abs(tau)), n_sat + jnp.any(sat), out
 
     def frame(carry, xs):
         d, pi, vs, flags = carry
@@ -299,8 +297,9 @@ def rollout(
         v_ee = jnp.concatenate([jacp.T @ d.qvel, jacr.T @ d.qvel])
         q, qd = d.qpos, d.qvel
         zeros = jnp.zeros_like(episode.q0)
-        inner = (d, pi, qd_ref, zeros, jnp.zeros((), jnp.int32), flags[1])
-        (d, pi, _, tau_peak, n_sat, out), _ = jax.lax.scan(physics, inner, None, length=n)
+        inner = (d, pi, zeros, jnp.zeros((), jnp.int32), flags[1])
+        step = lambda carry, _: (physics(qd_ref, carry), None)  # qd_ref is held for the frame
+        (d, pi, tau_peak, n_sat, out), _ = jax.lax.scan(step, inner, None, length=n)
         err = jnp.max(jnp.linalg.norm(uv - episode.uv_star, axis=-1))
         rec = ArmHistory(
             i * frame_dt, uv, err, v_c, v_ee, t_w_f, q, qd, tau_peak, z_est, z_true, valid, visible, w
