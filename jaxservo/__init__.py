@@ -2,7 +2,8 @@
 
 Depth of feature points from a known geometric model (the paper's equations
 (17)-(19)), a pinhole camera model, known object models, the IBVS law, a
-batched free-flying camera and the paper's eye-in-hand arm in MJX. Every numerical
+batched free-flying camera, the paper's eye-in-hand arm in MJX, and Monte Carlo
+studies over both (``StudyConfig``, ``run_study``). Every numerical
 function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
@@ -72,6 +73,8 @@ from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
 from jaxservo.sim_arm import rollout as rollout_arm
 from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, Target
 from jaxservo.sim_camera import rollout as rollout_camera
+from jaxservo.study import PoseSampling, StudyConfig, episode_metrics
+from jaxservo.study_runner import StudyError, condition_summary, load_study, run_study
 from jaxservo.transforms import se3_exp, so3_exp, so3_log, transform_points
 
 __version__ = "0.1.0"
@@ -94,10 +97,13 @@ __all__ = [
     "History",
     "PIGains",
     "PIState",
+    "PoseSampling",
     "Rectangle",
     "Rollout",
     "RunConfig",
     "ServoSettings",
+    "StudyConfig",
+    "StudyError",
     "TRIPLET_123",
     "TRIPLET_124",
     "Target",
@@ -106,11 +112,13 @@ __all__ = [
     "build_scenario",
     "camera_jacobian",
     "camera_to_mujoco",
+    "condition_summary",
     "constant_gain",
     "denormalize",
     "depth_from_face",
     "depth_from_triplet",
     "episodes_from",
+    "episode_metrics",
     "estimated_interaction",
     "face_points",
     "flea3",
@@ -119,6 +127,7 @@ __all__ = [
     "interaction_matrix",
     "joint_velocity",
     "load_mj_model",
+    "load_study",
     "make_arm",
     "manipulability",
     "mujoco_to_camera",
@@ -138,6 +147,7 @@ __all__ = [
     "rollout_camera",
     "rotation_mujoco_to_camera",
     "run_scenario",
+    "run_study",
     "sample_face_points",
     "sample_face_pose",
     "saturate",

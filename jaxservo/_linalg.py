@@ -80,3 +80,54 @@ def safe_norm(x: Array, axis: int = -1, keepdims: bool = False) -> Array:
     sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def svd_small(A: Array, *, sweeps: int | None = None) -> tuple[Array, Array, Array]:
+    """Thin SVD of a small (m, n) ``A``, m >= n, by one-sided (Hestenes) Jacobi.
+
+    Returns ``(U (m, n), s (n,), V (n, n))`` with ``A = U diag(s) V^T``; ``s`` is
+    not sorted. Pure element-wise arithmetic (cyclic sweeps over the column pairs,
+    ``lax.scan`` over ``sweeps``), so it needs no LAPACK call: jaxlib's batched
+    ``gesdd`` kernel deadlocks when two devices of one host call it at once (it
+    waits on the intra-op thread pool that both devices' executors occupy).
+    ``sweeps`` defaults to 6 (float64) or 5 (float32): Jacobi converges
+    quadratically; on random (8, 6) matrices, rank-deficient ones included, one
+    sweep fewer already reached machine precision.
+    Columns with ``s = 0`` get a zero ``U`` column.
+    """
+    m, n = A.shape
+    if m < n:
+        raise ValueError(f"svd_small needs rows >= columns, got {A.shape}")
+    dtype = A.dtype
+    if sweeps is None:
+        sweeps = 6 if dtype == jnp.float64 else 5
+    tiny = jnp.finfo(dtype).tiny
+    pairs = [(p, q) for p in range(n - 1) for q in range(p + 1, n)]
+
+    def rotate(carry, _):
+        U, V = carry
+        for p, q in pairs:
+            up, uq = U[:, p], U[:, q]
+            alpha, beta, gamma = jnp.sum(up * up), jnp.sum(uq * uq), jnp.sum(up * uq)
+            d = beta - alpha
+            # t = tan of the rotation that zeroes gamma, the smaller root; no
+            # division by gamma, and guarded where d = gamma = 0 (nothing to do).
+            r2 = d * d + 4.0 * gamma * gamma
+            live = r2 > tiny
+            r = jnp.sqrt(jnp.where(live, r2, 1.0))
+            sgn = jnp.where(d >= 0, 1.0, -1.0).astype(dtype)
+            den = jnp.abs(d) + r
+            t = jnp.where(live, 2.0 * gamma * sgn / jnp.where(live, den, 1.0), 0.0)
+            c = 1.0 / jnp.sqrt(1.0 + t * t)
+            s = c * t
+            U = U.at[:, p].set(c * up - s * uq).at[:, q].set(s * up + c * uq)
+            vp, vq = V[:, p], V[:, q]
+            V = V.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
+        return (U, V), None
+
+    (W, V), _ = jax.lax.scan(rotate, (A, jnp.eye(n, dtype=dtype)), None, length=sweeps)
+    s2 = jnp.sum(W * W, axis=0)
+    pos = s2 > 0
+    s = jnp.sqrt(jnp.where(pos, s2, 1.0))
+    U = jnp.where(pos[None, :], W / s[None, :], 0.0)
+    return U, jnp.where(pos, s, 0.0), V

@@ -130,10 +130,16 @@ def _cast_floats(tree, dtype):
     return jax.tree.map(cast, tree)
 
 
+def _local_device():
+    """This process's first device: MJX's default, ``jax.devices()[0]``, belongs
+    to process 0 in a multi-process (``jax.distributed``) run."""
+    return jax.local_devices()[0]
+
+
 def make_data(arm: Arm) -> mjx.Data:
     """``mjx.make_data`` in the arm's float dtype."""
     with mjx_scope():
-        return _cast_floats(mjx.make_data(arm.mjx), arm.q_min.dtype)
+        return _cast_floats(mjx.make_data(arm.mjx, device=_local_device()), arm.q_min.dtype)
 
 
 def make_arm(m: mujoco.MjModel, camera: Camera | None = None, dtype=None) -> Arm:
@@ -164,7 +170,7 @@ def make_arm(m: mujoco.MjModel, camera: Camera | None = None, dtype=None) -> Arm
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.asarray(1.0).dtype
     a = lambda x: jnp.asarray(x, dtype)
     with mjx_scope():
-        mx = _cast_floats(mjx.put_model(m), dtype)
+        mx = _cast_floats(mjx.put_model(m, device=_local_device()), dtype)
     return Arm(
         mjx=mx,
         q_min=a(m.jnt_range[:, 0]),
@@ -179,7 +185,7 @@ def make_arm(m: mujoco.MjModel, camera: Camera | None = None, dtype=None) -> Arm
         flange_site=int(flange),
         flange_body=int(m.site_bodyid[flange]),
         dt=float(m.opt.timestep),
-        constrained=bool(mjx.make_data(mx)._impl.efc_J.shape[0] > 0),
+        constrained=bool(mjx.make_data(mx, device=_local_device())._impl.efc_J.shape[0] > 0),
     )
 
 

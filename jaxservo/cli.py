@@ -3,6 +3,9 @@
   jaxservo run [--config FILE] [--out DIR]             the arm experiment (Figs. 5-9)
   jaxservo depth-tables [--config FILE] [--out DIR]    Tables I-VIII of the paper
   jaxservo compare-opencv [--config FILE] [--out DIR]  depth solvers vs OpenCV
+  jaxservo study [FILE] [--out DIR] [--host-devices N]   a Monte Carlo study (resumable)
+      [--coordinator HOST:PORT --num-processes P --process-id I]   over processes
+  jaxservo merge DIR                                   merge a study folder's chunks
 
 Each command runs its built-in default configuration when no ``--config`` is
 given, prints its results, and writes them with the resolved ``config.yaml``
@@ -23,10 +26,13 @@ from pathlib import Path
 XLA_CPU_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 
 
-def _setup_jax(dtype: str) -> None:
+def _setup_jax(dtype: str, host_devices: int | None = None) -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_use_fusion_emitters" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + XLA_CPU_FLAGS).strip()
+        flags = (flags + " " + XLA_CPU_FLAGS).strip()
+    if host_devices and "xla_force_host_platform_device_count" not in flags:
+        flags += f" --xla_force_host_platform_device_count={host_devices}"
+    os.environ["XLA_FLAGS"] = flags
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
@@ -126,6 +132,61 @@ def _compare_opencv(args) -> int:
     return _run_study(args, CompareConfig, compare_with_opencv, format_comparison, "compare-opencv")
 
 
+def _study(args) -> int:
+    from jaxservo import config as cfgmod
+    from jaxservo.study import StudyConfig
+
+    args.config = args.file
+    cfg = _load_config(args, StudyConfig)
+    if cfg is None:
+        return 2
+    host = args.host_devices if args.host_devices > 0 else (os.cpu_count() or 1)
+    _setup_jax(cfg.scenario.dtype, host)
+    import jax
+
+    if args.coordinator:
+        if args.num_processes is None or args.process_id is None:
+            print("error: --coordinator needs --num-processes and --process-id", file=sys.stderr)
+            return 2
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+        )
+    from jaxservo.study_runner import StudyError, run_study
+
+    out = Path(args.out) if args.out else Path("results") / f"study-{cfg.name}"
+    print(
+        f"study {cfg.name}: {cfg.n_episodes} episodes ({len(cfg.conditions)} conditions x"
+        f" {cfg.episodes_per_condition}) on the {cfg.backend} backend, {len(jax.local_devices())} device(s)"
+        f" x {jax.process_count()} process(es); writing to {out} (run again to resume)",
+        flush=True,
+    )
+    try:
+        summary = run_study(cfg, out, progress=not args.no_progress)
+    except (StudyError, cfgmod.ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if summary is not None:
+        print(summary["text"])
+        for f in summary["figures"]:
+            print(f"figure: {out / f}")
+        print(f"episodes: {out / 'episodes.parquet'}\nsummary: {out / 'summary.csv'}")
+    return 0
+
+
+def _merge(args) -> int:
+    from jaxservo.study_runner import StudyError, finish, load_study
+
+    try:
+        cfg = load_study(args.dir)
+        _setup_jax(cfg.scenario.dtype)
+        summary = finish(cfg, args.dir)
+    except (StudyError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary["text"])
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="jaxservo", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -138,6 +199,23 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--config", help="YAML config (default: the built-in one)")
         p.add_argument("--out", help="output folder (default: results/NAME-TIMESTAMP)")
         p.set_defaults(fn=fn)
+    p = sub.add_parser("study", help="a Monte Carlo sensitivity study (resumes where it stopped)")
+    p.add_argument("file", nargs="?", help="YAML StudyConfig (default: the built-in one)")
+    p.add_argument("--out", help="study folder (default: results/study-NAME; the same folder resumes)")
+    p.add_argument(
+        "--host-devices",
+        type=int,
+        default=0,
+        help="CPU devices to shard the episodes over (default 0: one per core)",
+    )
+    p.add_argument("--coordinator", help="jax.distributed coordinator HOST:PORT (multi-process runs)")
+    p.add_argument("--num-processes", type=int, help="number of processes (with --coordinator)")
+    p.add_argument("--process-id", type=int, help="this process's index (with --coordinator)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(fn=_study)
+    p = sub.add_parser("merge", help="merge and summarise a study folder's chunks")
+    p.add_argument("dir", help="the study folder")
+    p.set_defaults(fn=_merge)
     args = parser.parse_args(argv)
     return args.fn(args)
 

@@ -39,6 +39,8 @@ def _coerce(value: Any, tp: Any, field: str) -> Any:
             raise ConfigError(field, "true or false", value)
         return value
     if tp is str:
+        if isinstance(value, bool):
+            raise ConfigError(field, "a string (YAML reads true/false/yes/no as booleans: quote it)", value)
         if not isinstance(value, str):
             raise ConfigError(field, "a string", value)
         return value

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxservo._linalg import solve_small
+from jaxservo._linalg import solve_small, svd_small
 
 Array = jax.Array
 
@@ -108,19 +108,20 @@ def pinv_apply(
 
 
 def pinv(L: Array, *, rcond: float = 1e-6, damping: float = 0.0) -> Array:
-    """Pseudo-inverse (6, 2n) of ``L`` (2n, 6) by SVD.
+    """Pseudo-inverse (6, 2n) of ``L`` (2n, 6) by SVD (one-sided Jacobi,
+    :func:`jaxservo._linalg.svd_small`: no LAPACK call, so safe to shard).
 
     Singular values below ``rcond`` times the largest are dropped (as ViSP's
     ``vpMatrix::pseudoInverse``). With ``damping > 0`` it is the damped least
     squares inverse ``V diag(s / (s^2 + damping^2)) U^T`` instead.
     """
-    U, s, Vt = jnp.linalg.svd(L, full_matrices=False)
-    keep = s > rcond * s[0]
+    U, s, V = svd_small(L)
+    keep = s > rcond * jnp.max(s)
     if damping > 0:
         inv = s / (s * s + damping * damping)
     else:
         inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
-    return (Vt.T * inv[None, :]) @ U.T
+    return (V * inv[None, :]) @ U.T
 
 
 class Gain(NamedTuple):

@@ -1,4 +1,5 @@
-"""Figures of an arm run (the equivalents of the paper's Figs. 6-9) as PNG files.
+"""Figures as PNG files: an arm run (the equivalents of the paper's Figs. 6-9) and a
+Monte Carlo study (success rate, depth error, settling times).
 
 Kept out of the numerical core: it takes numpy arrays (an :class:`ArmRollout`
 converted with ``np.asarray``) and writes files. Uses matplotlib's Agg backend.
@@ -106,4 +107,99 @@ def arm_figures(history, uv_star: np.ndarray, image_size: tuple[int, int], out: 
     a2.grid(alpha=0.3)
     a2.legend(fontsize=8, ncol=4)
     paths.append(_save(fig, out / "errors.png"))
+    return paths
+
+
+def _pooled_success(df, by: list[str]):
+    """Success rate and 95 % Wilson interval of the valid starts, pooled over the
+    factors not in ``by``."""
+    from jaxservo.study_runner import wilson_interval
+
+    ok = df[df["start_ok"]]
+    g = ok.groupby(by, sort=True)["converged"].agg(["sum", "count"]).reset_index()
+    lo, hi = wilson_interval(g["sum"].to_numpy(), g["count"].to_numpy())
+    g["rate"] = g["sum"] / g["count"]
+    g["lo"], g["hi"] = lo, hi
+    return g
+
+
+def study_figures(df, summary, out: Path) -> list[Path]:
+    """The plots of a study from its episode table ``df`` (pandas): success rate
+    against noise (one curve per depth rule, one line style per rounding), first-image
+    depth error against depth (one curve per noise level) and the settling-time
+    distributions per depth rule. Returns the files written."""
+    plt = _pyplot()
+    out = Path(out)
+    paths = []
+    styles = {True: "-", False: "--"}
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    g = _pooled_success(df, ["depth_rule", "rounding", "noise_px"])
+    for (rule, rnd), h in g.groupby(["depth_rule", "rounding"], sort=True):
+        yerr = np.vstack([h["rate"] - h["lo"], h["hi"] - h["rate"]])
+        ax.errorbar(
+            h["noise_px"],
+            h["rate"],
+            yerr=yerr,
+            capsize=3,
+            marker="o",
+            ls=styles[bool(rnd)],
+            label=f"{rule}, {'integer' if rnd else 'real'} pixels",
+        )
+    ax.set(xlabel="pixel noise sigma [px]", ylabel="success rate (95 % Wilson CI)", ylim=(-0.02, 1.02))
+    ax.set_title("Convergence against pixel noise")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    paths.append(_save(fig, out / "success_vs_noise.png"))
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    ok = df[df["start_ok"] & df["depth_error_first"].notna()]
+    z = ok["initial_depth_m"].to_numpy()
+    edges = np.linspace(z.min(), z.max() + 1e-9, 9) if len(z) else np.linspace(0, 1, 9)
+    for (noise, rnd), h in ok.groupby(["noise_px", "rounding"], sort=True):
+        b = np.digitize(h["initial_depth_m"], edges) - 1
+        med = [
+            np.median(h["depth_error_first"].to_numpy()[b == i]) * 100 if np.any(b == i) else np.nan
+            for i in range(len(edges) - 1)
+        ]
+        axes[0].plot(
+            0.5 * (edges[1:] + edges[:-1]),
+            med,
+            marker="o",
+            ls=styles[bool(rnd)],
+            label=f"sigma {noise:g} px, {'integer' if rnd else 'real'}",
+        )
+    axes[0].set(xlabel="true depth of the first image [m]", ylabel="median |z_est - z| / z [%]", yscale="log")
+    axes[0].set_title("Single-image depth error against depth")
+    axes[0].legend(fontsize=7)
+    axes[0].grid(alpha=0.3, which="both")
+    for (noise, rnd), h in ok.groupby(["noise_px", "rounding"], sort=True):
+        axes[1].scatter(
+            h["initial_depth_m"],
+            h["depth_error_rms"] * 100,
+            s=4,
+            alpha=0.4,
+            label=f"sigma {noise:g} px, {'integer' if rnd else 'real'}",
+        )
+    axes[1].set(
+        xlabel="true depth of the first image [m]",
+        ylabel="rms |z_est - z| / z over the episode [%]",
+        yscale="log",
+    )
+    axes[1].set_title("Depth error over each episode")
+    axes[1].legend(fontsize=7, markerscale=3)
+    axes[1].grid(alpha=0.3, which="both")
+    paths.append(_save(fig, out / "depth_error.png"))
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    conv = df[df["converged"]]
+    t = conv["settling_time_s"].to_numpy()
+    bins = np.linspace(0, t.max() if t.size else 1.0, 31)
+    for rule, h in conv.groupby("depth_rule", sort=True):
+        ax.hist(h["settling_time_s"], bins=bins, histtype="step", lw=1.5, label=f"{rule} (n={len(h)})")
+    ax.set(xlabel="settling time [s]", ylabel="converged episodes")
+    ax.set_title("Settling-time distributions")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    paths.append(_save(fig, out / "settling_times.png"))
     return paths

@@ -147,6 +147,7 @@ class ArmHistory(NamedTuple):
     z_valid: Array  # (F,) the depth solver's valid flag
     visible: Array  # (F,) all four vertices inside the image
     manipulability: Array  # (F,) of the controller's camera Jacobian
+    true_pixel_error: Array  # (F,) the same as pixel_error for the exact image (no rounding, no noise)
 
 
 class ArmRollout(NamedTuple):
@@ -196,6 +197,12 @@ def measure(arm: Arm, p_w: Array, episode: ArmEpisode, R_w_c: Array, t_w_c: Arra
     uv = project(arm.camera, p_c)
     uv = jnp.where(episode.rounding, quantize(uv), uv)
     return pixel_noise(key, uv, episode.noise_px), p_c[:, 2], jnp.all(in_view(arm.camera, p_c))
+
+
+def exact_pixel_error(arm: Arm, p_w: Array, uv_star: Array, R_w_c: Array, t_w_c: Array) -> Array:
+    """Largest vertex distance [px] of the exact image (no rounding, no noise) from ``uv_star``."""
+    uv = project(arm.camera, (p_w - t_w_c[None, :]) @ R_w_c)
+    return jnp.max(jnp.linalg.norm(uv - uv_star, axis=-1))
 
 
 def vision_law(episode: ArmEpisode, settings: ArmSettings, uv: Array, z_true: Array):
@@ -288,7 +295,9 @@ def rollout(
         d, pi, vs, flags = carry
         k, i = xs
         d = kinematics(arm, d)
-        uv, z_true, visible = measure(arm, p_w, episode, *camera_pose(arm, d), k)
+        R_w_c, t_w_c = camera_pose(arm, d)
+        uv, z_true, visible = measure(arm, p_w, episode, R_w_c, t_w_c, k)
+        err_exact = exact_pixel_error(arm, p_w, episode.uv_star, R_w_c, t_w_c)
         J_c = camera_jacobian(arm, d, episode.R_f_c_model, episode.t_f_c_model)
         qd_ref, v_c, z_est, valid, w, vs = vision_step(episode, settings, vs, uv, z_true, J_c, frame_dt)
         _, t_w_f = flange_pose(arm, d)
@@ -302,7 +311,21 @@ def rollout(
         (d, pi, tau_peak, n_sat, out), _ = jax.lax.scan(step, inner, None, length=n)
         err = jnp.max(jnp.linalg.norm(uv - episode.uv_star, axis=-1))
         rec = ArmHistory(
-            i * frame_dt, uv, err, v_c, v_ee, t_w_f, q, qd, tau_peak, z_est, z_true, valid, visible, w
+            i * frame_dt,
+            uv,
+            err,
+            v_c,
+            v_ee,
+            t_w_f,
+            q,
+            qd,
+            tau_peak,
+            z_est,
+            z_true,
+            valid,
+            visible,
+            w,
+            err_exact,
         )
         flags = (flags[0] | ~visible, out, flags[2] | (w < settings.w_singular), flags[3] + n_sat)
         return (d, pi, vs, flags), rec

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxservo.camera import Camera, normalize, project, quantize
+from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
 from jaxservo.depth import depth_from_face
 from jaxservo.geometry import Cuboid, Rectangle
 from jaxservo.ibvs import Gain, estimated_interaction, ibvs_controller
@@ -55,6 +55,14 @@ class Episode(NamedTuple):
       noise_px: () Gaussian pixel noise [px].
       rounding: () bool, round pixels to integers.
       z_const: () depth of the ``constant`` rule [m].
+      latency: () bool or None: the controller acts on the previous step's image.
+      camera_model, face_model: the controller's intrinsics and face (None: the
+        true ones), for model-error studies.
+      R_c_m, t_c_m: None, or the controller's error in the hand-eye transform,
+        as the pose of the frame it believes is the camera's in the true camera
+        frame: the commanded twist is applied through it,
+        ``v_true = Ad(R_c_m, t_c_m) v`` (a free-flying camera carried by an end
+        effector whose hand-eye calibration is off by this transform).
     """
 
     R_w_c: Array
@@ -68,6 +76,11 @@ class Episode(NamedTuple):
     noise_px: Array
     rounding: Array
     z_const: Array
+    latency: Array | None = None
+    camera_model: Camera | None = None
+    face_model: Rectangle | None = None
+    R_c_m: Array | None = None
+    t_c_m: Array | None = None
 
 
 class History(NamedTuple):
@@ -77,11 +90,12 @@ class History(NamedTuple):
     error: Array  # (T,) squared feature error |e|^2 (normalized coordinates)
     v: Array  # (T, 6) commanded twist (camera frame)
     z_est: Array  # (T, 4) depth estimates [m]
-    z_true: Array  # (T, 4) true depths [m]
+    z_true: Array  # (T, 4) true depths of the image the controller used [m]
     z_valid: Array  # (T,) the depth solver's valid flag
     R_w_c: Array  # (T, 3, 3)
     t_w_c: Array  # (T, 3)
     active: Array  # (T,) bool, before convergence
+    visible: Array  # (T,) bool, all four vertices inside the image
 
 
 class ServoSettings(NamedTuple):
@@ -165,48 +179,65 @@ def rollout(
     if isinstance(target, Rectangle):
         target = Target.of_rectangle(target)
     p_o, face = target.p_o, target.face
-    xy_star = normalize(camera, episode.uv_star)
+    cam_m = camera if episode.camera_model is None else episode.camera_model
+    face_m = face if episode.face_model is None else episode.face_model
+    xy_star = normalize(cam_m, episode.uv_star)
     p_w = transform_points(episode.R_w_o, episode.t_w_o, p_o)  # the target does not move
 
-    def measure(R_w_c, t_w_c, k):
+    def image(R_w_c, t_w_c, k):
         p_c = (p_w - t_w_c[None, :]) @ R_w_c  # R_c_w = R_w_c^T
         uv = project(camera, p_c)
         uv = jnp.where(episode.rounding, quantize(uv), uv)
-        uv = uv + episode.noise_px * jax.random.normal(k, uv.shape, uv.dtype)
-        est = depth_from_face(camera, uv, face, method=settings.depth_method)
+        uv = pixel_noise(k, uv, episode.noise_px)
+        return uv, p_c[:, 2], jnp.all(in_view(camera, p_c))
+
+    def law(uv, z_true):
+        est = depth_from_face(cam_m, uv, face_m, method=settings.depth_method)
         z_est = jnp.where(est.valid, est.z, episode.z_star)
-        xy = normalize(camera, uv)
-        e = (xy - xy_star).reshape(-1)
+        e = (normalize(cam_m, uv) - xy_star).reshape(-1)
         L_hat = estimated_interaction(
             episode.rule,
-            xy,
+            normalize(cam_m, uv),
             xy_star,
-            z_true=p_c[:, 2],
+            z_true=z_true,
             z_est=z_est,
             z_star=episode.z_star,
             z_const=episode.z_const,
         )
-        return uv, e, L_hat, z_est, p_c[:, 2], est.valid
+        return e, L_hat, z_est, est.valid
+
+    def applied(v):
+        if episode.R_c_m is None:
+            return v
+        R, t = episode.R_c_m, episode.t_c_m
+        w = R @ v[3:]
+        return jnp.concatenate([R @ v[:3] + jnp.cross(t, w), w])
 
     keys = jax.random.split(key, steps)
     # The controller starts from the first step's own measurement (same noise key),
     # so that with the continuity term the first twist is exactly zero.
-    _, e0, L0, *_ = measure(episode.R_w_c, episode.t_w_c, keys[0])
+    uv0, z0, _ = image(episode.R_w_c, episode.t_w_c, keys[0])
+    e0, L0, *_ = law(uv0, z0)
     state0 = ctrl.init(L0, e0)
+    latency = jnp.zeros((), bool) if episode.latency is None else episode.latency
 
     def body(carry, k):
-        R_w_c, t_w_c, state, done = carry
-        uv, e, L_hat, z_est, z_true, z_valid = measure(R_w_c, t_w_c, k)
-        err = jnp.sum(e * e)
+        R_w_c, t_w_c, state, done, uv_prev, z_prev = carry
+        uv, z_true, visible = image(R_w_c, t_w_c, k)
+        uv_used = jnp.where(latency, uv_prev, uv)
+        z_used = jnp.where(latency, z_prev, z_true)
+        e_now = (normalize(cam_m, uv) - xy_star).reshape(-1)
+        e, L_hat, z_est, z_valid = law(uv_used, z_used)
+        err = jnp.sum(e_now * e_now)
         done = done | (err < threshold)
         v, state = ctrl.step(L_hat, e, state, dt)
         v = jnp.where(done, jnp.zeros_like(v), v)
-        dR, dt_ = se3_exp(v * dt)
+        dR, dt_ = se3_exp(applied(v) * dt)
         R_new, t_new = R_w_c @ dR, t_w_c + R_w_c @ dt_
-        rec = History(uv, err, v, z_est, z_true, z_valid, R_w_c, t_w_c, ~done)
-        return (R_new, t_new, state, done), rec
+        rec = History(uv, err, v, z_est, z_used, z_valid, R_w_c, t_w_c, ~done, visible)
+        return (R_new, t_new, state, done, uv, z_true), rec
 
-    init = (episode.R_w_c, episode.t_w_c, state0, jnp.zeros((), bool))
-    (_, _, _, done), hist = jax.lax.scan(body, init, keys)
+    init = (episode.R_w_c, episode.t_w_c, state0, jnp.zeros((), bool), uv0, z0)
+    (_, _, _, done, _, _), hist = jax.lax.scan(body, init, keys)
     first = jnp.where(done, jnp.sum(hist.active.astype(jnp.int32)), steps)
     return Rollout(hist, done, first)

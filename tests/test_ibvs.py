@@ -61,6 +61,44 @@ def test_pinv_against_numpy(damping):
     np.testing.assert_allclose(ibvs.pinv(jnp.asarray(L2)), np.linalg.pinv(L2, rcond=1e-6), atol=1e-9)
 
 
+@functools.cache
+def _svd_jit():
+    from jaxservo._linalg import svd_small
+
+    return jax.jit(jax.vmap(svd_small))
+
+
+@pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-12), (np.float32, 2e-5)])
+def test_jacobi_svd_against_numpy(dtype, tol):
+    """One-sided Jacobi SVD (no LAPACK) on 64 random (8, 6) matrices with column
+    scales over four decades, a quarter of them rank-deficient: it reconstructs
+    A, V is orthogonal and the singular values are LAPACK's, to ``tol`` relative."""
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(64, 8, 6)) * rng.uniform(0.01, 100, size=(64, 1, 6))
+    A[::4, :, 5] = 2.0 * A[::4, :, 0]
+    U, s, V = (np.asarray(x, np.float64) for x in _svd_jit()(jnp.asarray(A, dtype)))
+    scale = np.abs(A).max(axis=(1, 2))
+    rec = np.einsum("bij,bj,bkj->bik", U, s, V) - A
+    assert (np.abs(rec).max(axis=(1, 2)) / scale).max() < tol
+    assert np.abs(np.einsum("bji,bjk->bik", V, V) - np.eye(6)).max() < tol * 10
+    s_np = np.linalg.svd(A, compute_uv=False)
+    np.testing.assert_allclose(np.sort(s, axis=1)[:, ::-1], s_np, atol=tol * s_np[:, :1].max())
+
+
+def test_servo_loop_has_no_lapack_call():
+    """The IBVS step lowers to plain arithmetic: jaxlib's batched LAPACK kernels
+    deadlocked when two host devices called them at once (``gesdd`` in the old
+    pseudo-inverse), and sharded studies rely on there being none."""
+    cam, face = js.flea3(), js.square(0.02)
+
+    def step(L, uv):
+        return ibvs.pinv(L) @ jnp.ones(8), js.depth_from_face(cam, uv, face).z
+
+    L, uv = jnp.ones((2, 8, 6)), jnp.ones((2, 4, 2))
+    text = jax.jit(jax.vmap(step)).lower(L, uv).as_text()
+    assert "lapack" not in text.lower() and "custom_call" not in text
+
+
 def test_pinv_normal_equations_match_svd_on_full_rank():
     rng = np.random.default_rng(4)
     L, e = jnp.asarray(rng.normal(size=(8, 6))), jnp.asarray(rng.normal(size=8))

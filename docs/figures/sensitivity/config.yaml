@@ -1,0 +1,92 @@
+name: sensitivity
+backend: camera
+scenario:
+  target: square
+  desired_depth: 0.3
+  desired_tilt_deg:
+  - 0.0
+  - 0.0
+  desired_roll_deg: 0.0
+  initial_offset:
+  - 0.03
+  - -0.02
+  - -0.15
+  initial_rotation_deg:
+  - 4.0
+  - -6.0
+  - 30.0
+  duration: 20.0
+  camera_rate: 30.0
+  physics_dt: 0.001
+  latency_frames: 0
+  depth_rule: paper
+  depth_method: paper
+  rounding: true
+  noise_px: 0.0
+  z_const: 0.3
+  gain:
+    l0: 0.5
+    linf: 0.5
+    l0_slope: 0.0
+  kp:
+  - 200.0
+  - 200.0
+  - 100.0
+  - 20.0
+  - 20.0
+  - 20.0
+  ki:
+  - 2000.0
+  - 2000.0
+  - 1000.0
+  - 200.0
+  - 200.0
+  - 200.0
+  v_max: 0.25
+  w_max_deg: 30.0
+  continuity_rate: null
+  settle_px: 1.0
+  joint_limits: false
+  compare_rules: true
+  seed: 0
+  dtype: float64
+episodes_per_condition: 64
+poses:
+  offset_xy_m: 0.04
+  offset_z_m:
+  - -0.2
+  - -0.05
+  tilt_deg: 10.0
+  roll_deg:
+  - -90.0
+  - 90.0
+  attempts: 4
+rounding:
+- true
+- false
+noise_px:
+- 0.0
+- 0.5
+- 1.0
+- 2.0
+depth_rule:
+- 'true'
+- current
+- paper
+- desired
+gain:
+- l0: 0.5
+  linf: 0.5
+  l0_slope: 0.0
+latency_frames:
+- 0
+focal_error:
+- 0.0
+side_error:
+- 0.0
+hand_eye_mm:
+- 0.0
+hand_eye_deg:
+- 0.0
+chunk_size: 512
+seed: 0

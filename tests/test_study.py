@@ -1,0 +1,292 @@
+"""Monte Carlo studies: configuration errors, the table's physics against
+closed-form facts, and 'nothing lost, nothing repeated': the same table after a
+kill and a resume, over 2 host devices and over 2 jax.distributed processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxservo import config as cfgmod
+from jaxservo.study import METRIC_DOCS, StudyConfig
+from jaxservo.study_runner import StudyError, chunk_path, merge, n_chunks, run_study, wilson_interval
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: A small camera study: 16 conditions x 8 poses, chunks of 16 (8 chunks); 4 s
+#: episodes at a gain of 2 (time constant 0.5 s) so that exact runs converge.
+CAMERA_YAML = """
+name: test-camera
+backend: camera
+scenario: {duration: 4.0}
+gain: [{l0: 2.0, linf: 2.0}]
+episodes_per_condition: 8
+poses: {offset_xy_m: 0.03, offset_z_m: [-0.1, -0.02], tilt_deg: 8.0, roll_deg: [-30.0, 30.0]}
+rounding: [false]
+noise_px: [0.0, 1.0]
+depth_rule: [current, paper]
+side_error: [0.0, 0.05]
+hand_eye_deg: [0.0, 5.0]
+chunk_size: 16
+seed: 3
+"""
+#: The same poses on the arm, 0.2 s (7 frames), noise-free: 8 episodes, one chunk.
+ARM_YAML = """
+name: test-arm
+backend: arm
+scenario: {duration: 0.2}
+gain: [{l0: 2.0, linf: 2.0}]
+episodes_per_condition: 8
+poses: {offset_xy_m: 0.03, offset_z_m: [-0.1, -0.02], tilt_deg: 8.0, roll_deg: [-30.0, 30.0]}
+rounding: [false]
+chunk_size: 8
+seed: 3
+"""
+
+
+def _env():
+    return {**os.environ, "JAXSERVO_JAX_CACHE": jax.config.jax_compilation_cache_dir, "PYTHONPATH": str(ROOT)}
+
+
+def _cli(*args, log):
+    cmd = [sys.executable, "-m", "jaxservo.cli", "study", *map(str, args), "--no-progress"]
+    return subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+
+def _worker(cfg, out, pause, log):
+    cmd = [sys.executable, "-m", "tests._study_worker", str(cfg), str(out), str(pause)]
+    return subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(proc, log_path, timeout):
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 0, Path(log_path).read_text()[-3000:]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """The camera study run in this process, and the same study in other processes:
+    over 2 host devices, over 2 jax.distributed processes on the loopback address,
+    and one killed after two chunks. The arm study runs in its own process too."""
+    tmp = tmp_path_factory.mktemp("study")
+    cam_yaml, arm_yaml = tmp / "camera.yaml", tmp / "arm.yaml"
+    cam_yaml.write_text(CAMERA_YAML)
+    arm_yaml.write_text(ARM_YAML)
+    logs = {k: open(tmp / f"{k}.log", "wb") for k in ("arm", "dev2", "dist0", "dist1", "killed")}
+    procs = {}
+    try:
+        procs["arm"] = _worker(arm_yaml, tmp / "arm", 0.0, logs["arm"])
+        cfg = cfgmod.load(StudyConfig, cam_yaml)
+        summary = run_study(cfg, tmp / "ref", progress=False)  # compiles, fills the persistent cache
+        port = _free_port()
+        procs["dev2"] = _cli(cam_yaml, "--out", tmp / "dev2", "--host-devices", 2, log=logs["dev2"])
+        for i in (0, 1):
+            procs[f"dist{i}"] = _cli(
+                cam_yaml, "--out", tmp / "dist", "--host-devices", 1, "--coordinator", f"127.0.0.1:{port}",
+                "--num-processes", 2, "--process-id", i, log=logs[f"dist{i}"],
+            )  # fmt: skip
+        procs["killed"] = _worker(cam_yaml, tmp / "resume", 2.0, logs["killed"])
+        ref = pd.read_parquet(tmp / "ref" / "episodes.parquet")
+        yield dict(tmp=tmp, cfg=cfg, summary=summary, procs=procs, ref=ref)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        for f in logs.values():
+            f.close()
+
+
+def test_sensitivity_config_loads_and_names_bad_fields(tmp_path):
+    cfg = cfgmod.load(StudyConfig, ROOT / "configs" / "sensitivity.yaml")
+    assert len(cfg.conditions) == 32 and cfg.n_episodes == 2048
+    bad = {
+        "noise_px: [0.0, -1.0]": "noise_px[1]",
+        "depth_rule: [paper, guess]": "depth_rule[1]",
+        "scenario: {noise_px: 1.0}": "scenario.noise_px",
+        "poses: {roll_deg: [30.0, -30.0]}": "poses.roll_deg",
+        "gain: [{l0: 0.1, linf: 0.5}]": "gain[0].l0",
+        "hand_eye_deg: [90.0]": "hand_eye_deg[0]",
+        "backend: gpu": "backend",
+        "chunk_size: 0": "chunk_size",
+        "episodes: 3": "episodes",
+    }
+    for text, field in bad.items():
+        (tmp_path / "bad.yaml").write_text(text + "\n")
+        with pytest.raises(cfgmod.ConfigError) as e:
+            cfgmod.load(StudyConfig, tmp_path / "bad.yaml")
+        assert e.value.field == field, (text, str(e.value))
+
+
+def test_wilson_interval_known_values():
+    """Wilson's 95 % score interval: 5/10 -> [0.2366, 0.7634]; 0/10 -> [0, 0.2775]."""
+    lo, hi = wilson_interval(np.array([5, 0, 10]), np.array([10, 10, 10]))
+    np.testing.assert_allclose(lo, [0.2366, 0.0, 0.7225], atol=1e-4)
+    np.testing.assert_allclose(hi, [0.7634, 0.2775, 1.0], atol=1e-4)
+
+
+def test_table_columns_outputs_and_physics(study):
+    """The table has one documented row per episode; the outputs exist; and the
+    physics holds: exact pixels give exact depths, a 5 % error in the face's sides
+    gives exactly 5 % depth error (the scale ambiguity of a known-size target),
+    1 px noise a larger one, and the noise-free loops converge."""
+    df, tmp, cfg = study["ref"], study["tmp"], study["cfg"]
+    assert len(df) == cfg.n_episodes == 128 and list(df["episode"]) == list(range(128))
+    assert set(METRIC_DOCS) <= set(df.columns)
+    out = tmp / "ref"
+    for f in ("config.yaml", "columns.json", "summary.csv", "summary.txt", "summary.json",
+              "success_vs_noise.png", "depth_error.png", "settling_times.png"):  # fmt: skip
+        assert (out / f).stat().st_size > 0, f
+    assert (out / "success_vs_noise.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ok = df[df["start_ok"]]
+    assert len(ok) >= 120
+    exact = ok[(ok["noise_px"] == 0) & (ok["side_error"] == 0)]
+    assert exact["depth_error_first"].max() < 1e-9
+    scaled = ok[(ok["noise_px"] == 0) & (ok["side_error"] == 0.05)]
+    np.testing.assert_allclose(scaled["depth_error_first"], 0.05, rtol=1e-7)
+    noisy = ok[(ok["noise_px"] == 1) & (ok["side_error"] == 0)]
+    assert noisy["depth_error_first"].median() > 1e-4
+    # Poses are shared by the conditions (common random numbers).
+    first = df.groupby("pose")[["offset_x_m", "initial_rotation_deg"]].nunique()
+    assert (first == 1).all().all()
+    # Noise-free, right model, no hand-eye error: every valid start converges.
+    clean = exact[exact["hand_eye_deg"] == 0]
+    assert clean["converged"].all(), clean[["episode", "final_true_pixel_error_px"]]
+    assert np.isfinite(clean["settling_time_s"]).all() and (clean["settling_time_s"] > 0).all()
+    # Camera backend: torque columns are null, flags false.
+    assert df["peak_torque_Nm"].isna().all() and not df["joint_limit"].any()
+    s = pd.read_csv(out / "summary.csv")
+    assert len(s) == 16 and s["valid_starts"].sum() == len(ok)
+    assert ((s["success_lo"] <= s["success_rate"]) & (s["success_rate"] <= s["success_hi"])).all()
+
+
+def test_ctrl_c_then_resume_gives_the_same_table(study):
+    cfg, tmp = study["cfg"], study["tmp"]
+    out = tmp / "interrupted"
+    done = []
+
+    def stop_after_three(k):
+        done.append(k)
+        if len(done) == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_study(cfg, out, progress=False, on_chunk=stop_after_three)
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == [chunk_path(out, k).name for k in range(3)]
+    with pytest.raises(StudyError, match="missing"):
+        merge(cfg, out)
+    again = []
+    run_study(cfg, out, progress=False, on_chunk=again.append)
+    assert again == list(range(3, n_chunks(cfg)))  # nothing repeated
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "episodes.parquet"), study["ref"], check_exact=True)
+
+
+def test_kill_then_resume_gives_the_same_table(study):
+    """A study process killed (SIGKILL) after two chunks resumes here from them."""
+    tmp, cfg = study["tmp"], study["cfg"]
+    proc, out = study["procs"]["killed"], tmp / "resume"
+    deadline = time.time() + 240
+    while len(list((out / "chunks").glob("*.parquet"))) < 2 if (out / "chunks").exists() else True:
+        assert proc.poll() is None and time.time() < deadline, (tmp / "killed.log").read_text()[-3000:]
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    have = sorted(p.name for p in (out / "chunks").iterdir())
+    assert 2 <= len(have) < n_chunks(cfg) and all(n.endswith(".parquet") for n in have)  # no half files
+    again = []
+    run_study(cfg, out, progress=False, on_chunk=again.append)
+    assert len(again) == n_chunks(cfg) - len(have)
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "episodes.parquet"), study["ref"], check_exact=True)
+
+
+def test_another_study_in_the_same_folder_is_refused(study):
+    other = StudyConfig(name="other", episodes_per_condition=2)
+    with pytest.raises(StudyError, match="another study"):
+        run_study(other, study["tmp"] / "ref", progress=False)
+
+
+@pytest.mark.timeout(400)
+def test_two_host_devices_give_the_same_table(study):
+    tmp = study["tmp"]
+    _wait(study["procs"]["dev2"], tmp / "dev2.log", 360)
+    assert "2 device(s) x 1 process(es)" in (tmp / "dev2.log").read_text()
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(tmp / "dev2" / "episodes.parquet"), study["ref"], check_exact=True
+    )
+
+
+@pytest.mark.timeout(400)
+def test_two_distributed_processes_give_the_same_table(study):
+    tmp = study["tmp"]
+    for i in (0, 1):
+        _wait(study["procs"][f"dist{i}"], tmp / f"dist{i}.log", 360)
+    assert "1 device(s) x 2 process(es)" in (tmp / "dist0.log").read_text()
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(tmp / "dist" / "episodes.parquet"), study["ref"], check_exact=True
+    )
+
+
+@pytest.mark.timeout(500)
+def test_arm_backend_agrees_with_the_camera_at_the_start(study):
+    """The arm study (its own process) starts from the same sampled poses, reached
+    by IK: its first images and depth estimates equal the free camera's, and its
+    arm-only columns are filled."""
+    tmp = study["tmp"]
+    _wait(study["procs"]["arm"], tmp / "arm.log", 480)
+    arm = pd.read_parquet(tmp / "arm" / "episodes.parquet")
+    assert len(arm) == 8 and arm["start_ok"].all()
+    cam = study["ref"]
+    cam = cam[
+        (cam["noise_px"] == 0)
+        & (cam["side_error"] == 0)
+        & (cam["hand_eye_deg"] == 0)
+        & (cam["depth_rule"] == "current")
+    ]
+    cam = cam.set_index("pose").loc[arm["pose"]]
+    np.testing.assert_allclose(arm["initial_pixel_error_px"], cam["initial_pixel_error_px"], atol=1e-5)
+    np.testing.assert_allclose(arm["initial_depth_m"], cam["initial_depth_m"], atol=1e-8)
+    np.testing.assert_allclose(arm["depth_error_first"], cam["depth_error_first"], atol=1e-9)
+    assert arm["peak_torque_Nm"].notna().all() and (arm["peak_torque_Nm"] > 0).all()
+    assert (arm["peak_torque_fraction"] <= 1.0 + 1e-12).all()
+    assert not arm["converged"].any()  # 0.2 s is too short: the flag can be false
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_shipped_sensitivity_study_end_to_end(tmp_path):
+    """``jaxservo study configs/sensitivity.yaml`` (2048 episodes): the table, the
+    summary and the plots; with exact pixels and true depths every start converges."""
+    from jaxservo.cli import main
+
+    assert (
+        main(["study", str(ROOT / "configs" / "sensitivity.yaml"), "--out", str(tmp_path), "--no-progress"])
+        == 0
+    )
+    df = pd.read_parquet(tmp_path / "episodes.parquet")
+    assert len(df) == 2048
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert len(s) == 32
+    exact = s[(s["noise_px"] == 0) & (~s["rounding"]) & (s["depth_rule"] == "true")]
+    assert (exact["success_rate"] == 1.0).all()
+    for f in ("success_vs_noise.png", "depth_error.png", "settling_times.png"):
+        assert (tmp_path / f).stat().st_size > 10_000
