@@ -23,6 +23,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -198,13 +199,33 @@ def run_study(
             t_first = t_first or time.perf_counter()
     t1 = time.perf_counter()
     if nproc > 1:
+        _wait_for_all_chunks(cfg, out)
         from jax.experimental import multihost_utils
 
+        # Every process gets here within a poll interval of the others, well inside
+        # the 30 s in which the CPU collectives (gloo) must first connect.
         multihost_utils.sync_global_devices("jaxservo-study-chunks-written")
     if pid != 0:
         return None
     timing = {"setup_and_first_group_s": (t_first or t1) - t0, "total_s": t1 - t0, "episodes_run": ran}
     return finish(cfg, out, timing=timing, devices=len(devices), processes=nproc)
+
+
+def _wait_for_all_chunks(cfg: StudyConfig, out: Path, poll_s: float = 0.5) -> None:
+    """Wait until every process's chunks are on the (shared) disk. Processes end
+    their shares minutes apart (work and compile differ); a collective barrier
+    alone would time out. A process that dies is reported by jax.distributed's
+    coordination service (heartbeats), which ends the others."""
+    t0 = last = time.perf_counter()
+    while missing := [k for k in range(n_chunks(cfg)) if not chunk_path(out, k).exists()]:
+        if time.perf_counter() - last > 60:
+            last = time.perf_counter()
+            print(
+                f"waiting for {len(missing)} chunk(s) of the other processes ({last - t0:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+        time.sleep(poll_s)
 
 
 def merge(cfg: StudyConfig, out: str | Path):

@@ -1,6 +1,6 @@
 """Run a study in its own process (for tests/test_study.py): ``python -m
-tests._study_worker CONFIG OUT SLEEP``. After each chunk is written it sleeps
-``SLEEP`` seconds, so that a test can kill it part way."""
+tests._study_worker CONFIG OUT STOP_AFTER``. After writing ``STOP_AFTER`` chunks
+(0: never) it waits, so that a test can kill it part way."""
 
 import os
 import sys
@@ -22,6 +22,13 @@ from jaxservo.study import StudyConfig  # noqa: E402
 from jaxservo.study_runner import run_study  # noqa: E402
 
 if __name__ == "__main__":
-    cfg_path, out, pause = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    cfg_path, out, stop_after = sys.argv[1], sys.argv[2], int(sys.argv[3])
     cfg = cfgmod.load(StudyConfig, cfg_path)
-    run_study(cfg, out, progress=False, on_chunk=lambda k: time.sleep(pause))
+    written = []
+
+    def on_chunk(k):
+        written.append(k)
+        if len(written) == stop_after:
+            time.sleep(3600)
+
+    run_study(cfg, out, progress=False, on_chunk=on_chunk)

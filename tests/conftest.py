@@ -18,3 +18,23 @@ jax.config.update(
     os.environ.get("JAXSERVO_JAX_CACHE", os.path.expanduser("~/.cache/jaxservo/jax")),
 )
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
+def pytest_collection_finish(session):
+    """Start the study tests' background processes as soon as they are selected,
+    so that their compiles overlap the other modules (tests/_study_jobs.py)."""
+    if any(item.nodeid.startswith("tests/test_study.py") for item in session.items):
+        import tempfile
+        from pathlib import Path
+
+        from tests import _study_jobs
+
+        _study_jobs.start(
+            Path(tempfile.mkdtemp(prefix="jaxservo-study-jobs-")), jax.config.jax_compilation_cache_dir
+        )
+
+
+def pytest_sessionfinish(session, exitstatus):
+    from tests import _study_jobs
+
+    _study_jobs.stop()

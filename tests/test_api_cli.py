@@ -13,6 +13,7 @@ from jaxservo.cli import main
 from jaxservo.compare import CompareConfig, compare_with_opencv
 from jaxservo.paper import DepthTablesConfig
 from jaxservo.scenario import RunConfig
+from jaxservo.study import StudyConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,7 +84,12 @@ def test_bad_config_names_the_field(tmp_path, capsys, yaml_text, field):
     assert f"'{field}'" in capsys.readouterr().err
 
 
-CONFIG_CLASSES = {"compare": CompareConfig, "depth": DepthTablesConfig, "run": RunConfig}
+CONFIG_CLASSES = {
+    "compare": CompareConfig,
+    "depth": DepthTablesConfig,
+    "run": RunConfig,
+    "sensitivity": StudyConfig,
+}
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))

@@ -6,9 +6,7 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,58 +18,23 @@ import pytest
 from jaxservo import config as cfgmod
 from jaxservo.study import METRIC_DOCS, StudyConfig
 from jaxservo.study_runner import StudyError, chunk_path, merge, n_chunks, run_study, wilson_interval
+from tests import _study_jobs
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: A small camera study: 16 conditions x 8 poses, chunks of 16 (8 chunks); 4 s
-#: episodes at a gain of 2 (time constant 0.5 s) so that exact runs converge.
-CAMERA_YAML = """
-name: test-camera
-backend: camera
-scenario: {duration: 4.0}
-gain: [{l0: 2.0, linf: 2.0}]
-episodes_per_condition: 8
-poses: {offset_xy_m: 0.03, offset_z_m: [-0.1, -0.02], tilt_deg: 8.0, roll_deg: [-30.0, 30.0]}
-rounding: [false]
-noise_px: [0.0, 1.0]
-depth_rule: [current, paper]
-side_error: [0.0, 0.05]
-hand_eye_deg: [0.0, 5.0]
-chunk_size: 16
-seed: 3
-"""
-#: The same poses on the arm, 0.2 s (7 frames), noise-free: 8 episodes, one chunk.
-ARM_YAML = """
-name: test-arm
-backend: arm
-scenario: {duration: 0.2}
-gain: [{l0: 2.0, linf: 2.0}]
-episodes_per_condition: 8
-poses: {offset_xy_m: 0.03, offset_z_m: [-0.1, -0.02], tilt_deg: 8.0, roll_deg: [-30.0, 30.0]}
-rounding: [false]
-chunk_size: 8
-seed: 3
-"""
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def _env():
-    return {**os.environ, "JAXSERVO_JAX_CACHE": jax.config.jax_compilation_cache_dir, "PYTHONPATH": str(ROOT)}
-
-
-def _cli(*args, log):
-    cmd = [sys.executable, "-m", "jaxservo.cli", "study", *map(str, args), "--no-progress"]
-    return subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-
-
-def _worker(cfg, out, pause, log):
-    cmd = [sys.executable, "-m", "tests._study_worker", str(cfg), str(out), str(pause)]
-    return subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """The camera study run in this process; the other runs are the background
+    jobs of :mod:`tests._study_jobs` (started at collection)."""
+    jobs = _study_jobs.start(tmp_path_factory.mktemp("study-jobs"), jax.config.jax_compilation_cache_dir)
+    tmp = tmp_path_factory.mktemp("study")
+    cfg = cfgmod.load(StudyConfig, jobs["tmp"] / "camera.yaml")
+    summary = run_study(cfg, tmp / "ref", progress=False)
+    ref = pd.read_parquet(tmp / "ref" / "episodes.parquet")
+    return dict(tmp=tmp, jobs=jobs["tmp"], cfg=cfg, summary=summary, procs=jobs["procs"], ref=ref)
 
 
 def _wait(proc, log_path, timeout):
@@ -81,40 +44,6 @@ def _wait(proc, log_path, timeout):
         proc.kill()
         raise
     assert proc.returncode == 0, Path(log_path).read_text()[-3000:]
-
-
-@pytest.fixture(scope="module")
-def study(tmp_path_factory):
-    """The camera study run in this process, and the same study in other processes:
-    over 2 host devices, over 2 jax.distributed processes on the loopback address,
-    and one killed after two chunks. The arm study runs in its own process too."""
-    tmp = tmp_path_factory.mktemp("study")
-    cam_yaml, arm_yaml = tmp / "camera.yaml", tmp / "arm.yaml"
-    cam_yaml.write_text(CAMERA_YAML)
-    arm_yaml.write_text(ARM_YAML)
-    logs = {k: open(tmp / f"{k}.log", "wb") for k in ("arm", "dev2", "dist0", "dist1", "killed")}
-    procs = {}
-    try:
-        procs["arm"] = _worker(arm_yaml, tmp / "arm", 0.0, logs["arm"])
-        cfg = cfgmod.load(StudyConfig, cam_yaml)
-        summary = run_study(cfg, tmp / "ref", progress=False)  # compiles, fills the persistent cache
-        port = _free_port()
-        procs["dev2"] = _cli(cam_yaml, "--out", tmp / "dev2", "--host-devices", 2, log=logs["dev2"])
-        for i in (0, 1):
-            procs[f"dist{i}"] = _cli(
-                cam_yaml, "--out", tmp / "dist", "--host-devices", 1, "--coordinator", f"127.0.0.1:{port}",
-                "--num-processes", 2, "--process-id", i, log=logs[f"dist{i}"],
-            )  # fmt: skip
-        procs["killed"] = _worker(cam_yaml, tmp / "resume", 2.0, logs["killed"])
-        ref = pd.read_parquet(tmp / "ref" / "episodes.parquet")
-        yield dict(tmp=tmp, cfg=cfg, summary=summary, procs=procs, ref=ref)
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        for f in logs.values():
-            f.close()
 
 
 def test_sensitivity_config_loads_and_names_bad_fields(tmp_path):
@@ -202,20 +131,21 @@ def test_ctrl_c_then_resume_gives_the_same_table(study):
 
 
 def test_kill_then_resume_gives_the_same_table(study):
-    """A study process killed (SIGKILL) after two chunks resumes here from them."""
-    tmp, cfg = study["tmp"], study["cfg"]
-    proc, out = study["procs"]["killed"], tmp / "resume"
-    deadline = time.time() + 240
-    while len(list((out / "chunks").glob("*.parquet"))) < 2 if (out / "chunks").exists() else True:
-        assert proc.poll() is None and time.time() < deadline, (tmp / "killed.log").read_text()[-3000:]
+    """A study process killed (SIGKILL) after it wrote two chunks resumes here from
+    them (the job waits after its second chunk, so the kill is always part way)."""
+    jobs, cfg = study["jobs"], study["cfg"]
+    proc, out = study["procs"]["killed"], jobs / "resume"
+    deadline = time.time() + 300
+    while len(list(out.glob("chunks/*.parquet"))) < 2:
+        assert proc.poll() is None and time.time() < deadline, (jobs / "killed.log").read_text()[-3000:]
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     have = sorted(p.name for p in (out / "chunks").iterdir())
-    assert 2 <= len(have) < n_chunks(cfg) and all(n.endswith(".parquet") for n in have)  # no half files
+    assert have == [chunk_path(out, k).name for k in range(2)]  # whole files only, no temporaries
     again = []
     run_study(cfg, out, progress=False, on_chunk=again.append)
-    assert len(again) == n_chunks(cfg) - len(have)
+    assert again == list(range(2, n_chunks(cfg)))
     pd.testing.assert_frame_equal(pd.read_parquet(out / "episodes.parquet"), study["ref"], check_exact=True)
 
 
@@ -227,7 +157,7 @@ def test_another_study_in_the_same_folder_is_refused(study):
 
 @pytest.mark.timeout(400)
 def test_two_host_devices_give_the_same_table(study):
-    tmp = study["tmp"]
+    tmp = study["jobs"]
     _wait(study["procs"]["dev2"], tmp / "dev2.log", 360)
     assert "2 device(s) x 1 process(es)" in (tmp / "dev2.log").read_text()
     pd.testing.assert_frame_equal(
@@ -237,7 +167,7 @@ def test_two_host_devices_give_the_same_table(study):
 
 @pytest.mark.timeout(400)
 def test_two_distributed_processes_give_the_same_table(study):
-    tmp = study["tmp"]
+    tmp = study["jobs"]
     for i in (0, 1):
         _wait(study["procs"][f"dist{i}"], tmp / f"dist{i}.log", 360)
     assert "1 device(s) x 2 process(es)" in (tmp / "dist0.log").read_text()
@@ -251,7 +181,7 @@ def test_arm_backend_agrees_with_the_camera_at_the_start(study):
     """The arm study (its own process) starts from the same sampled poses, reached
     by IK: its first images and depth estimates equal the free camera's, and its
     arm-only columns are filled."""
-    tmp = study["tmp"]
+    tmp = study["jobs"]
     _wait(study["procs"]["arm"], tmp / "arm.log", 480)
     arm = pd.read_parquet(tmp / "arm" / "episodes.parquet")
     assert len(arm) == 8 and arm["start_ok"].all()
