@@ -1,8 +1,8 @@
-"""Background processes of tests/test_study.py, started by conftest.py as soon as
-collection ends (so that their compiles overlap the other test modules on the
-second core): the camera study over 2 host devices, over 2 jax.distributed
-processes on the loopback address, one stopped after two chunks (to be killed),
-and the arm study."""
+"""Background processes of tests/test_study.py. conftest.py starts the arm study
+and a camera study that stops after two chunks (to be killed) as soon as
+collection ends, so that their compiles overlap the other test modules on the
+second core; the camera study over 2 host devices and over 2 jax.distributed
+processes on the loopback address start later, from the persistent cache."""
 
 from __future__ import annotations
 
@@ -75,28 +75,38 @@ def _free_port() -> int:
 
 
 def start(tmp: Path, cache: str) -> dict:
-    """Start the jobs once per session; returns ``{"tmp", "procs", "logs"}``."""
+    """Start the first jobs, once per session: the arm study and the camera study
+    that stops after two chunks (its compile fills the persistent cache for the
+    single-device camera program). Returns ``{"tmp", "procs", "logs", "cache"}``."""
     if _JOBS:
         return _JOBS
     tmp.mkdir(parents=True, exist_ok=True)
     cam, arm = tmp / "camera.yaml", tmp / "arm.yaml"
     cam.write_text(CAMERA_YAML)
     arm.write_text(ARM_YAML)
-    names = ("arm", "dev2", "dist0", "dist1", "killed")
-    logs = {k: open(tmp / f"{k}.log", "wb") for k in names}
-    cli = ("jaxservo.cli", "study", cam, "--no-progress")
-    port = _free_port()
+    logs = {k: open(tmp / f"{k}.log", "wb") for k in ("arm", "dev2", "dist0", "dist1", "killed")}
     procs = {
         "arm": _popen(("tests._study_worker", arm, tmp / "arm", 0), logs["arm"], cache),
-        "dev2": _popen(cli + ("--out", tmp / "dev2", "--host-devices", 2), logs["dev2"], cache),
         "killed": _popen(("tests._study_worker", cam, tmp / "resume", 2), logs["killed"], cache),
     }
+    _JOBS.update(tmp=tmp, procs=procs, logs=logs, cache=cache)
+    return _JOBS
+
+
+def start_sharded() -> dict:
+    """Start the camera study over 2 host devices and over 2 jax.distributed
+    processes (after the single-device program is in the persistent cache)."""
+    tmp, procs, logs, cache = (_JOBS[k] for k in ("tmp", "procs", "logs", "cache"))
+    if "dev2" in procs:
+        return _JOBS
+    cli = ("jaxservo.cli", "study", tmp / "camera.yaml", "--no-progress")
+    procs["dev2"] = _popen(cli + ("--out", tmp / "dev2", "--host-devices", 2), logs["dev2"], cache)
+    port = _free_port()
     for i in (0, 1):
         dist = ("--out", tmp / "dist", "--host-devices", 1, "--coordinator", f"127.0.0.1:{port}")
         procs[f"dist{i}"] = _popen(
             cli + dist + ("--num-processes", 2, "--process-id", i), logs[f"dist{i}"], cache
         )
-    _JOBS.update(tmp=tmp, procs=procs, logs=logs)
     return _JOBS
 
 

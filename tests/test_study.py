@@ -28,11 +28,15 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     """The camera study run in this process; the other runs are the background
-    jobs of :mod:`tests._study_jobs` (started at collection)."""
+    jobs of :mod:`tests._study_jobs`."""
     jobs = _study_jobs.start(tmp_path_factory.mktemp("study-jobs"), jax.config.jax_compilation_cache_dir)
     tmp = tmp_path_factory.mktemp("study")
     cfg = cfgmod.load(StudyConfig, jobs["tmp"] / "camera.yaml")
+    killed = jobs["procs"]["killed"]
+    while not list((jobs["tmp"] / "resume").glob("chunks/*.parquet")) and killed.poll() is None:
+        time.sleep(0.1)  # its compile is in the persistent cache from now on
     summary = run_study(cfg, tmp / "ref", progress=False)
+    _study_jobs.start_sharded()
     ref = pd.read_parquet(tmp / "ref" / "episodes.parquet")
     return dict(tmp=tmp, jobs=jobs["tmp"], cfg=cfg, summary=summary, procs=jobs["procs"], ref=ref)
 
