@@ -11,6 +11,8 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,6 +54,7 @@ chunk_size: 8
 
 
 _JOBS: dict = {}
+_LOCK = threading.Lock()
 
 
 def _env(cache: str) -> dict:
@@ -90,15 +93,31 @@ def start(tmp: Path, cache: str) -> dict:
         "killed": _popen(("tests._study_worker", cam, tmp / "resume", 2), logs["killed"], cache),
     }
     _JOBS.update(tmp=tmp, procs=procs, logs=logs, cache=cache)
+    threading.Thread(target=_start_sharded_when_cached, daemon=True).start()
     return _JOBS
+
+
+def _start_sharded_when_cached() -> None:
+    """Start the sharded jobs as soon as the killed job has written a chunk (its
+    compile is then in the persistent cache), so that they run while the other
+    test modules do rather than at the end."""
+    killed, resume = _JOBS["procs"]["killed"], _JOBS["tmp"] / "resume"
+    while _JOBS and not list(resume.glob("chunks/*.parquet")) and killed.poll() is None:
+        time.sleep(0.2)
+    start_sharded()
 
 
 def start_sharded() -> dict:
     """Start the camera study over 2 host devices and over 2 jax.distributed
     processes (after the single-device program is in the persistent cache)."""
-    tmp, procs, logs, cache = (_JOBS[k] for k in ("tmp", "procs", "logs", "cache"))
-    if "dev2" in procs:
+    with _LOCK:
+        return _start_sharded()
+
+
+def _start_sharded() -> dict:
+    if not _JOBS or "dev2" in _JOBS["procs"]:
         return _JOBS
+    tmp, procs, logs, cache = (_JOBS[k] for k in ("tmp", "procs", "logs", "cache"))
     cli = ("jaxservo.cli", "study", tmp / "camera.yaml", "--no-progress")
     procs["dev2"] = _popen(cli + ("--out", tmp / "dev2", "--host-devices", 2), logs["dev2"], cache)
     port = _free_port()
@@ -111,12 +130,13 @@ def start_sharded() -> dict:
 
 
 def stop() -> None:
-    for p in _JOBS.get("procs", {}).values():
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    for f in _JOBS.get("logs", {}).values():
-        f.close()
-    if "tmp" in _JOBS:
-        shutil.rmtree(_JOBS["tmp"], ignore_errors=True)
-    _JOBS.clear()
+    with _LOCK:  # no late start after this
+        for p in _JOBS.get("procs", {}).values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        for f in _JOBS.get("logs", {}).values():
+            f.close()
+        if "tmp" in _JOBS:
+            shutil.rmtree(_JOBS["tmp"], ignore_errors=True)
+        _JOBS.clear()

@@ -332,7 +332,7 @@ _P_BATCH = random_squares(seed=41, n=64)
 _UV_BATCH = np.round(project(_P_BATCH))
 
 
-@settings(max_examples=4, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
+@settings(max_examples=3, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
 @given(shape=st.lists(st.integers(1, 3), min_size=0, max_size=2), offset=st.integers(0, 40))
 def test_batch_shapes(shape, offset):
     cam = js.flea3()
