@@ -1,8 +1,10 @@
-"""Background processes of tests/test_study.py. conftest.py starts the arm study
-and a camera study that stops after two chunks (to be killed) as soon as
-collection ends, so that their compiles overlap the other test modules on the
-second core; the camera study over 2 host devices and over 2 jax.distributed
-processes on the loopback address start later, from the persistent cache."""
+"""Background processes of tests/test_study.py, started by conftest.py while the
+other test modules run, so that their compiles use the second core when it is
+otherwise idle: a camera study that stops after two chunks (to be killed) at
+collection; the arm study when tests/test_depth.py starts (after the arm
+module's own background job); the camera study over 2 host devices and over 2
+jax.distributed processes on the loopback address when tests/test_ibvs.py
+starts, from the persistent cache the first job filled."""
 
 from __future__ import annotations
 
@@ -12,7 +14,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,55 +79,50 @@ def _free_port() -> int:
 
 
 def start(tmp: Path, cache: str) -> dict:
-    """Start the first jobs, once per session: the arm study and the camera study
-    that stops after two chunks (its compile fills the persistent cache for the
-    single-device camera program). Returns ``{"tmp", "procs", "logs", "cache"}``."""
-    if _JOBS:
-        return _JOBS
-    tmp.mkdir(parents=True, exist_ok=True)
-    cam, arm = tmp / "camera.yaml", tmp / "arm.yaml"
-    cam.write_text(CAMERA_YAML)
-    arm.write_text(ARM_YAML)
-    logs = {k: open(tmp / f"{k}.log", "wb") for k in ("arm", "dev2", "dist0", "dist1", "killed")}
-    procs = {
-        "arm": _popen(("tests._study_worker", arm, tmp / "arm", 0), logs["arm"], cache),
-        "killed": _popen(("tests._study_worker", cam, tmp / "resume", 2), logs["killed"], cache),
-    }
-    _JOBS.update(tmp=tmp, procs=procs, logs=logs, cache=cache)
-    threading.Thread(target=_start_sharded_when_cached, daemon=True).start()
-    return _JOBS
-
-
-def _start_sharded_when_cached() -> None:
-    """Start the sharded jobs as soon as the killed job has written a chunk (its
-    compile is then in the persistent cache), so that they run while the other
-    test modules do rather than at the end."""
-    killed, resume = _JOBS["procs"]["killed"], _JOBS["tmp"] / "resume"
-    while _JOBS and not list(resume.glob("chunks/*.parquet")) and killed.poll() is None:
-        time.sleep(0.2)
-    start_sharded()
-
-
-def start_sharded() -> dict:
-    """Start the camera study over 2 host devices and over 2 jax.distributed
-    processes (after the single-device program is in the persistent cache)."""
+    """Start the camera study that stops after two chunks (to be killed), once per
+    session: its compile fills the persistent cache for the single-device camera
+    program. Returns ``{"tmp", "procs", "logs", "cache"}``."""
     with _LOCK:
-        return _start_sharded()
-
-
-def _start_sharded() -> dict:
-    if not _JOBS or "dev2" in _JOBS["procs"]:
-        return _JOBS
-    tmp, procs, logs, cache = (_JOBS[k] for k in ("tmp", "procs", "logs", "cache"))
-    cli = ("jaxservo.cli", "study", tmp / "camera.yaml", "--no-progress")
-    procs["dev2"] = _popen(cli + ("--out", tmp / "dev2", "--host-devices", 2), logs["dev2"], cache)
-    port = _free_port()
-    for i in (0, 1):
-        dist = ("--out", tmp / "dist", "--host-devices", 1, "--coordinator", f"127.0.0.1:{port}")
-        procs[f"dist{i}"] = _popen(
-            cli + dist + ("--num-processes", 2, "--process-id", i), logs[f"dist{i}"], cache
+        if _JOBS:
+            return _JOBS
+        tmp.mkdir(parents=True, exist_ok=True)
+        (tmp / "camera.yaml").write_text(CAMERA_YAML)
+        (tmp / "arm.yaml").write_text(ARM_YAML)
+        logs = {k: open(tmp / f"{k}.log", "wb") for k in ("arm", "dev2", "dist0", "dist1", "killed")}
+        killed = _popen(
+            ("tests._study_worker", tmp / "camera.yaml", tmp / "resume", 2), logs["killed"], cache
         )
-    return _JOBS
+        _JOBS.update(tmp=tmp, procs={"killed": killed}, logs=logs, cache=cache)
+        return _JOBS
+
+
+def start_arm() -> None:
+    """Start the arm study (its own compile, about a minute)."""
+    with _LOCK:
+        if _JOBS and "arm" not in _JOBS["procs"]:
+            tmp = _JOBS["tmp"]
+            _JOBS["procs"]["arm"] = _popen(
+                ("tests._study_worker", tmp / "arm.yaml", tmp / "arm", 0),
+                _JOBS["logs"]["arm"],
+                _JOBS["cache"],
+            )
+
+
+def start_sharded() -> None:
+    """Start the camera study over 2 host devices and over 2 jax.distributed
+    processes (best once the single-device program is in the persistent cache)."""
+    with _LOCK:
+        if not _JOBS or "dev2" in _JOBS["procs"]:
+            return
+        tmp, procs, logs, cache = (_JOBS[k] for k in ("tmp", "procs", "logs", "cache"))
+        cli = ("jaxservo.cli", "study", tmp / "camera.yaml", "--no-progress")
+        procs["dev2"] = _popen(cli + ("--out", tmp / "dev2", "--host-devices", 2), logs["dev2"], cache)
+        port = _free_port()
+        for i in (0, 1):
+            dist = ("--out", tmp / "dist", "--host-devices", 1, "--coordinator", f"127.0.0.1:{port}")
+            procs[f"dist{i}"] = _popen(
+                cli + dist + ("--num-processes", 2, "--process-id", i), logs[f"dist{i}"], cache
+            )
 
 
 def stop() -> None:

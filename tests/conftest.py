@@ -34,6 +34,15 @@ def pytest_collection_finish(session):
         )
 
 
+def pytest_runtest_setup(item):
+    from tests import _study_jobs
+
+    if item.nodeid >= "tests/test_depth.py":
+        _study_jobs.start_arm()
+    if item.nodeid >= "tests/test_ibvs.py":
+        _study_jobs.start_sharded()
+
+
 def pytest_sessionfinish(session, exitstatus):
     from tests import _study_jobs
 

@@ -35,8 +35,9 @@ def study(tmp_path_factory):
     killed = jobs["procs"]["killed"]
     while not list((jobs["tmp"] / "resume").glob("chunks/*.parquet")) and killed.poll() is None:
         time.sleep(0.1)  # its compile is in the persistent cache from now on
-    summary = run_study(cfg, tmp / "ref", progress=False)
+    _study_jobs.start_arm()
     _study_jobs.start_sharded()
+    summary = run_study(cfg, tmp / "ref", progress=False)
     ref = pd.read_parquet(tmp / "ref" / "episodes.parquet")
     return dict(tmp=tmp, jobs=jobs["tmp"], cfg=cfg, summary=summary, procs=jobs["procs"], ref=ref)
 
