@@ -194,10 +194,11 @@ def rollout(
     def law(uv, z_true):
         est = depth_from_face(cam_m, uv, face_m, method=settings.depth_method)
         z_est = jnp.where(est.valid, est.z, episode.z_star)
-        e = (normalize(cam_m, uv) - xy_star).reshape(-1)
+        xy = normalize(cam_m, uv)
+        e = (xy - xy_star).reshape(-1)
         L_hat = estimated_interaction(
             episode.rule,
-            normalize(cam_m, uv),
+            xy,
             xy_star,
             z_true=z_true,
             z_est=z_est,

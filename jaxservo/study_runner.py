@@ -172,7 +172,7 @@ def run_study(
     S, N = cfg.chunk_size, cfg.n_episodes
     size = lambda k: min(S, N - k * S)
     t0 = time.perf_counter()
-    sc, conds = setup(cfg)
+    sc, conds = setup(cfg) if todo else (None, None)  # a finished study only re-merges
     bar = tqdm(
         total=sum(size(k) for k in mine),
         initial=sum(size(k) for k in mine if k not in todo),
