@@ -3,7 +3,8 @@
 Depth of feature points from a known geometric model (the paper's equations
 (17)-(19)), a pinhole camera model, known object models, the IBVS law, a
 batched free-flying camera, the paper's eye-in-hand arm in MJX, and Monte Carlo
-studies over both (``StudyConfig``, ``run_study``). Every numerical
+studies over both (``StudyConfig``, ``run_study``) and gain tuning by gradient
+descent through the rollout (``TuneConfig``, ``run_tune``). Every numerical
 function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
@@ -76,6 +77,8 @@ from jaxservo.sim_camera import rollout as rollout_camera
 from jaxservo.study import PoseSampling, StudyConfig, episode_metrics
 from jaxservo.study_runner import StudyError, condition_summary, load_study, run_study
 from jaxservo.transforms import se3_exp, so3_exp, so3_log, transform_points
+from jaxservo.tune import LossConfig, TuneConfig, episode_loss, loss_and_grad
+from jaxservo.tune_runner import TuneError, load_tune, run_tune
 
 __version__ = "0.1.0"
 
@@ -95,6 +98,7 @@ __all__ = [
     "FACE_PAIRS",
     "Gain",
     "History",
+    "LossConfig",
     "PIGains",
     "PIState",
     "PoseSampling",
@@ -107,6 +111,8 @@ __all__ = [
     "TRIPLET_123",
     "TRIPLET_124",
     "Target",
+    "TuneConfig",
+    "TuneError",
     "TwoTripletResult",
     "VISP",
     "build_scenario",
@@ -117,8 +123,9 @@ __all__ = [
     "denormalize",
     "depth_from_face",
     "depth_from_triplet",
-    "episodes_from",
+    "episode_loss",
     "episode_metrics",
+    "episodes_from",
     "estimated_interaction",
     "face_points",
     "flea3",
@@ -128,6 +135,8 @@ __all__ = [
     "joint_velocity",
     "load_mj_model",
     "load_study",
+    "load_tune",
+    "loss_and_grad",
     "make_arm",
     "manipulability",
     "mujoco_to_camera",
@@ -148,6 +157,7 @@ __all__ = [
     "rotation_mujoco_to_camera",
     "run_scenario",
     "run_study",
+    "run_tune",
     "sample_face_points",
     "sample_face_pose",
     "saturate",

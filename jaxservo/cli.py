@@ -6,6 +6,7 @@
   jaxservo study [FILE] [--out DIR] [--host-devices N]   a Monte Carlo study (resumable)
       [--coordinator HOST:PORT --num-processes P --process-id I]   over processes
   jaxservo merge DIR                                   merge a study folder's chunks
+  jaxservo tune [FILE] [--out DIR]                     tune the gains through the rollout (optax)
 
 Each command runs its built-in default configuration when no ``--config`` is
 given, prints its results, and writes them with the resolved ``config.yaml``
@@ -187,6 +188,36 @@ def _merge(args) -> int:
     return 0
 
 
+def _tune(args) -> int:
+    from jaxservo import config as cfgmod
+    from jaxservo.tune import TuneConfig
+
+    args.config = args.file
+    cfg = _load_config(args, TuneConfig)
+    if cfg is None:
+        return 2
+    _setup_jax(cfg.scenario.dtype)
+    from jaxservo.tune_runner import TuneError, run_tune
+
+    out = Path(args.out) if args.out else Path("results") / f"tune-{cfg.name}"
+    print(
+        f"tune {cfg.name}: {cfg.optimizer.name} on {cfg.train_episodes} training scenarios"
+        f" ({cfg.backend} backend, {cfg.gradient}-mode gradients), {cfg.optimizer.steps} steps;"
+        f" writing to {out} (run again to resume)",
+        flush=True,
+    )
+    try:
+        summary = run_tune(cfg, out, progress=not args.no_progress)
+    except (TuneError, cfgmod.ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary["text"])
+    for f in summary["figures"]:
+        print(f"figure: {out / f}")
+    print(f"tuned scenario: {out / 'tuned.yaml'}\nsummary: {out / 'summary.json'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="jaxservo", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -213,6 +244,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--process-id", type=int, help="this process's index (with --coordinator)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=_study)
+    p = sub.add_parser("tune", help="tune the gains by gradient descent through the rollout (resumes)")
+    p.add_argument("file", nargs="?", help="YAML TuneConfig (default: the built-in one)")
+    p.add_argument("--out", help="output folder (default: results/tune-NAME; the same folder resumes)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(fn=_tune)
     p = sub.add_parser("merge", help="merge and summarise a study folder's chunks")
     p.add_argument("dir", help="the study folder")
     p.set_defaults(fn=_merge)

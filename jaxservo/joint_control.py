@@ -37,15 +37,15 @@ def pi_init(nv: int, dtype=None, xp=jnp) -> PIState:
 
 
 def pi_torque(gains: PIGains, state: PIState, qd_ref, qd, bias, tau_max, dt, xp=jnp):
-    """One step of the PI law. All vectors (nv,). Returns ``(tau, state, saturated)``.
+    """One step of the PI law. All vectors (nv,). Returns ``(tau, state, excess)``.
 
-    ``dt`` [s] is the physics step; ``saturated`` (nv,) marks joints at their limit.
+    ``dt`` [s] is the physics step; ``excess`` (nv,) is the commanded torque beyond
+    the limit, ``tau_raw - tau`` [N m] (nonzero where a joint saturates).
     """
     e = qd_ref - qd
     integral = state.integral + e * dt
     tau_raw = bias + gains.kp * e + gains.ki * integral
     tau = xp.clip(tau_raw, -tau_max, tau_max)
     excess = tau_raw - tau
-    saturated = excess != 0
-    windup = saturated & (e * excess > 0)
-    return tau, PIState(xp.where(windup, state.integral, integral)), saturated
+    windup = (excess != 0) & (e * excess > 0)
+    return tau, PIState(xp.where(windup, state.integral, integral)), excess

@@ -203,3 +203,23 @@ def study_figures(df, summary, out: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     paths.append(_save(fig, out / "settling_times.png"))
     return paths
+
+
+def tune_figures(losses, initial: float, grid_best: float | None, out: str | Path) -> list[Path]:
+    """``loss_curve.png``: the training loss per optimizer step (the last point is
+    the final update's theta), with the initial and the grid search's best loss."""
+    plt = _pyplot()
+    out = Path(out)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    steps = np.arange(len(losses))
+    ax.plot(steps, losses, "o-", ms=3, lw=1.2, label="gradient descent (training batch)")
+    ax.axhline(initial, color="0.5", ls=":", lw=1, label=f"initial gains ({initial:.4g})")
+    if grid_best is not None:
+        ax.axhline(grid_best, color="tab:red", ls="--", lw=1, label=f"grid search best ({grid_best:.4g})")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("mean episode loss [s]")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Gain tuning through the rollout")
+    return [_save(fig, out / "loss_curve.png")]

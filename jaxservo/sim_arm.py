@@ -62,6 +62,10 @@ class ArmSettings(NamedTuple):
         below manipulability ``w0`` (see :func:`jaxservo.arm.joint_velocity`).
       w_singular: an episode whose manipulability falls below it is flagged.
       settle_px: settling band [px] on the largest vertex pixel error.
+      remat: rematerialise each camera frame in reverse-mode differentiation
+        (``jax.checkpoint`` of the frame body): memory per episode is the
+        carried state per frame plus one frame's physics steps, for about one
+        more forward pass of compute. No effect on the forward values.
     """
 
     camera_rate: float = 30.0
@@ -75,6 +79,7 @@ class ArmSettings(NamedTuple):
     damping_max: float = 0.05
     w_singular: float = 5e-4
     settle_px: float = 1.0
+    remat: bool = False
 
     def steps_per_frame(self, dt: float) -> int:
         n = int(round(1.0 / (self.camera_rate * dt)))
@@ -148,6 +153,8 @@ class ArmHistory(NamedTuple):
     visible: Array  # (F,) all four vertices inside the image
     manipulability: Array  # (F,) of the controller's camera Jacobian
     true_pixel_error: Array  # (F,) the same as pixel_error for the exact image (no rounding, no noise)
+    uv_exact: Array  # (F, 4, 2) the exact image (no rounding, no noise) [px]
+    torque_excess: Array  # (F,) integral over the frame of sum_j ((tau_cmd_j - tau_j) / tau_max_j)^2 [s]
 
 
 class ArmRollout(NamedTuple):
@@ -162,7 +169,8 @@ class ArmRollout(NamedTuple):
 
 
 def physics_step(arm: Arm, d: mjx.Data, qd_ref: Array, gains: PIGains, pi: PIState):
-    """One physics step under the PI law. Returns ``(d, pi, tau, saturated)``.
+    """One physics step under the PI law. Returns ``(d, pi, tau, excess)``: the
+    applied torques and the command beyond the torque limits (nv,) [N m].
 
     MJX stages in MuJoCo's order: position and velocity (``mj_step1``), the
     control from the current ``qfrc_bias``, then actuation, acceleration,
@@ -171,12 +179,12 @@ def physics_step(arm: Arm, d: mjx.Data, qd_ref: Array, gains: PIGains, pi: PISta
     m = arm.mjx
     with mjx_scope():
         d = mjx.fwd_velocity(m, mjx.fwd_position(m, d))
-    tau, pi, sat = pi_torque(gains, pi, qd_ref, d.qvel, d.qfrc_bias, arm.tau_max, arm.dt)
+    tau, pi, excess = pi_torque(gains, pi, qd_ref, d.qvel, d.qfrc_bias, arm.tau_max, arm.dt)
     with mjx_scope():
         d = mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d.replace(ctrl=tau)))
         d = mjx.solve(m, d) if arm.constrained else d.replace(qacc=d.qacc_smooth)
         d = mjx.euler(m, d)
-    return d, pi, tau, sat
+    return d, pi, tau, excess
 
 
 def _controller(episode: ArmEpisode, settings: ArmSettings):
@@ -199,9 +207,14 @@ def measure(arm: Arm, p_w: Array, episode: ArmEpisode, R_w_c: Array, t_w_c: Arra
     return pixel_noise(key, uv, episode.noise_px), p_c[:, 2], jnp.all(in_view(arm.camera, p_c))
 
 
+def exact_image(arm: Arm, p_w: Array, R_w_c: Array, t_w_c: Array) -> Array:
+    """The exact image (4, 2) [px] of the world points ``p_w`` (no rounding, no noise)."""
+    return project(arm.camera, (p_w - t_w_c[None, :]) @ R_w_c)
+
+
 def exact_pixel_error(arm: Arm, p_w: Array, uv_star: Array, R_w_c: Array, t_w_c: Array) -> Array:
     """Largest vertex distance [px] of the exact image (no rounding, no noise) from ``uv_star``."""
-    uv = project(arm.camera, (p_w - t_w_c[None, :]) @ R_w_c)
+    uv = exact_image(arm, p_w, R_w_c, t_w_c)
     return jnp.max(jnp.linalg.norm(uv - uv_star, axis=-1))
 
 
@@ -286,10 +299,11 @@ def rollout(
     pi0 = pi_init(arm.nv, episode.q0.dtype)
 
     def physics(qd_ref, carry):
-        d, pi, tau_peak, n_sat, out = carry
-        d, pi, tau, sat = physics_step(arm, d, qd_ref, episode.pi, pi)
+        d, pi, tau_peak, n_sat, excess_sq, out = carry
+        d, pi, tau, excess = physics_step(arm, d, qd_ref, episode.pi, pi)
         out = out | jnp.any((d.qpos < arm.q_min) | (d.qpos > arm.q_max))
-        return d, pi, jnp.maximum(tau_peak, jnp.abs(tau)), n_sat + jnp.any(sat), out
+        excess_sq = excess_sq + jnp.sum((excess / arm.tau_max) ** 2) * arm.dt
+        return d, pi, jnp.maximum(tau_peak, jnp.abs(tau)), n_sat + jnp.any(excess != 0), excess_sq, out
 
     def frame(carry, xs):
         d, pi, vs, flags = carry
@@ -297,7 +311,8 @@ def rollout(
         d = kinematics(arm, d)
         R_w_c, t_w_c = camera_pose(arm, d)
         uv, z_true, visible = measure(arm, p_w, episode, R_w_c, t_w_c, k)
-        err_exact = exact_pixel_error(arm, p_w, episode.uv_star, R_w_c, t_w_c)
+        uv_exact = exact_image(arm, p_w, R_w_c, t_w_c)
+        err_exact = jnp.max(jnp.linalg.norm(uv_exact - episode.uv_star, axis=-1))
         J_c = camera_jacobian(arm, d, episode.R_f_c_model, episode.t_f_c_model)
         qd_ref, v_c, z_est, valid, w, vs = vision_step(episode, settings, vs, uv, z_true, J_c, frame_dt)
         _, t_w_f = flange_pose(arm, d)
@@ -306,9 +321,9 @@ def rollout(
         v_ee = jnp.concatenate([jacp.T @ d.qvel, jacr.T @ d.qvel])
         q, qd = d.qpos, d.qvel
         zeros = jnp.zeros_like(episode.q0)
-        inner = (d, pi, zeros, jnp.zeros((), jnp.int32), flags[1])
+        inner = (d, pi, zeros, jnp.zeros((), jnp.int32), jnp.zeros((), zeros.dtype), flags[1])
         step = lambda carry, _: (physics(qd_ref, carry), None)  # qd_ref is held for the frame
-        (d, pi, tau_peak, n_sat, out), _ = jax.lax.scan(step, inner, None, length=n)
+        (d, pi, tau_peak, n_sat, excess_sq, out), _ = jax.lax.scan(step, inner, None, length=n)
         err = jnp.max(jnp.linalg.norm(uv - episode.uv_star, axis=-1))
         rec = ArmHistory(
             i * frame_dt,
@@ -326,13 +341,16 @@ def rollout(
             visible,
             w,
             err_exact,
+            uv_exact,
+            excess_sq,
         )
         flags = (flags[0] | ~visible, out, flags[2] | (w < settings.w_singular), flags[3] + n_sat)
         return (d, pi, vs, flags), rec
 
     no = jnp.zeros((), bool)
     flags0 = (no, no, no, jnp.zeros((), jnp.int32))
-    (_, _, _, flags), hist = jax.lax.scan(frame, (d0, pi0, vs0, flags0), (keys, jnp.arange(frames)))
+    body = jax.checkpoint(frame, prevent_cse=False) if settings.remat else frame
+    (_, _, _, flags), hist = jax.lax.scan(body, (d0, pi0, vs0, flags0), (keys, jnp.arange(frames)))
     settled, t_settle = settling(hist.pixel_error, settings.settle_px, frame_dt)
     return ArmRollout(
         hist,

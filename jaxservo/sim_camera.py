@@ -112,6 +112,9 @@ class ServoSettings(NamedTuple):
       depth_method: :func:`jaxservo.depth_from_face` method for the estimated
         depths: ``"paper"`` (the paper's two triplets, ~10x cheaper) or
         ``"refine"`` (least squares over the six distances, more accurate).
+      remat: rematerialise each step in reverse-mode differentiation
+        (``jax.checkpoint`` of the step): memory per episode is the carried
+        state per step, for about one more forward pass. No effect on the values.
     """
 
     dt: float = 0.01
@@ -122,6 +125,7 @@ class ServoSettings(NamedTuple):
     continuity_rate: float | None = None
     pinv_method: str = "svd"
     depth_method: str = "paper"
+    remat: bool = False
 
 
 DEFAULT_SETTINGS = ServoSettings()
@@ -239,6 +243,7 @@ def rollout(
         return (R_new, t_new, state, done, uv, z_true), rec
 
     init = (episode.R_w_c, episode.t_w_c, state0, jnp.zeros((), bool), uv0, z0)
-    (_, _, _, done, _, _), hist = jax.lax.scan(body, init, keys)
+    step = jax.checkpoint(body, prevent_cse=False) if settings.remat else body
+    (_, _, _, done, _, _), hist = jax.lax.scan(step, init, keys)
     first = jnp.where(done, jnp.sum(hist.active.astype(jnp.int32)), steps)
     return Rollout(hist, done, first)

@@ -287,7 +287,19 @@ def draw_episode(
     c, j = index // E, index % E
     key = jax.random.fold_in(jax.random.key(cfg.seed), j)
     k_pose, k_dir_t, k_dir_r, k_noise = jax.random.split(key, 4)
-    offsets, R_offs = sample_offsets(k_pose, cfg.poses, dtype)
+    offset, R_off, q0, ok = initial_pose(sc, k_pose, cfg.poses, arm=arm)
+    R_err = so3_exp(conds.hand_eye_rad[c] * _unit(k_dir_r, dtype))
+    t_err = conds.hand_eye_m[c] * _unit(k_dir_t, dtype)
+    return EpisodeDraw(c.astype(jnp.int32), j.astype(jnp.int32), offset, R_off, q0, ok, R_err, t_err, k_noise)
+
+
+def initial_pose(sc: Scenario, key: Array, poses: PoseSampling, *, arm: bool):
+    """The first of ``poses.attempts`` candidate initial camera poses (drawn from
+    ``key``) from which the four vertices are in view and, with ``arm``, that
+    inverse kinematics reaches. Returns ``(offset (3,), R_off (3, 3), q0 (nv,),
+    ok)`` relative to the desired camera (``q0`` is the desired configuration
+    without ``arm``); ``ok`` is False when no candidate qualifies."""
+    offsets, R_offs = sample_offsets(key, poses, sc.arm.q_min.dtype)
     R_s, t_s = sc.R_w_c_star, sc.t_w_c_star
     p_w = transform_points(sc.episode.R_w_o, sc.episode.t_w_o, sc.target.p_o)
 
@@ -302,19 +314,7 @@ def draw_episode(
 
     q0s, oks = jax.vmap(candidate)(offsets, R_offs)
     first = jnp.argmax(oks)
-    R_err = so3_exp(conds.hand_eye_rad[c] * _unit(k_dir_r, dtype))
-    t_err = conds.hand_eye_m[c] * _unit(k_dir_t, dtype)
-    return EpisodeDraw(
-        c.astype(jnp.int32),
-        j.astype(jnp.int32),
-        offsets[first],
-        R_offs[first],
-        q0s[first],
-        jnp.any(oks),
-        R_err,
-        t_err,
-        k_noise,
-    )
+    return offsets[first], R_offs[first], q0s[first], jnp.any(oks)
 
 
 def _models(sc: Scenario, conds: Conditions, c: Array):
@@ -326,10 +326,10 @@ def _models(sc: Scenario, conds: Conditions, c: Array):
     return cam_m, Rectangle(face.a * s, face.b * s)
 
 
-def camera_settings(cfg: StudyConfig) -> ServoSettings:
-    """The free-flying camera's loop: one step per camera frame, the base
-    scenario's vision law; it never stops early (the settling band decides)."""
-    s = cfg.scenario
+def camera_settings(s: RunConfig) -> ServoSettings:
+    """The free-flying camera's loop for scenario ``s``: one step per camera
+    frame, the scenario's vision law; it never stops early (the settling band
+    decides)."""
     return ServoSettings(
         dt=1.0 / s.camera_rate,
         threshold=0.0,
@@ -340,8 +340,23 @@ def camera_settings(cfg: StudyConfig) -> ServoSettings:
     )
 
 
-def camera_steps(cfg: StudyConfig) -> int:
-    return int(math.ceil(cfg.scenario.duration * cfg.scenario.camera_rate))
+def camera_steps(s: RunConfig) -> int:
+    """Camera frames of scenario ``s`` on the free-flying camera."""
+    return int(math.ceil(s.duration * s.camera_rate))
+
+
+def exact_images(sc: Scenario, R_w_c: Array, t_w_c: Array) -> Array:
+    """The exact images (T, 4, 2) [px] (no rounding, no noise) of the target from
+    the camera poses ``R_w_c`` (T, 3, 3), ``t_w_c`` (T, 3)."""
+    ep = sc.episode
+    p_w = transform_points(ep.R_w_o, ep.t_w_o, sc.target.p_o)
+    return jax.vmap(lambda R, t: project(sc.arm.camera, (p_w - t[None, :]) @ R))(R_w_c, t_w_c)
+
+
+def exact_pixel_errors(sc: Scenario, R_w_c: Array, t_w_c: Array) -> Array:
+    """Largest vertex error [px] (T,) of the exact images from the camera poses."""
+    uv = exact_images(sc, R_w_c, t_w_c)
+    return jnp.max(jnp.sqrt(jnp.sum((uv - sc.episode.uv_star[None]) ** 2, axis=-1)), axis=-1)
 
 
 def _depth_stats(z_est, z_true, valid):
@@ -407,15 +422,13 @@ def camera_episode(cfg: StudyConfig, sc: Scenario, conds: Conditions, index: Arr
         R_c_m=d.R_err,
         t_c_m=d.t_err,
     )
-    settings = camera_settings(cfg)
+    settings = camera_settings(cfg.scenario)
     r = camera_rollout(
-        sc.arm.camera, sc.target, episode, d.noise_key, steps=camera_steps(cfg), settings=settings
+        sc.arm.camera, sc.target, episode, d.noise_key, steps=camera_steps(cfg.scenario), settings=settings
     )
     h = r.history
-    dist = lambda uv: jnp.max(jnp.sqrt(jnp.sum((uv - ep.uv_star[None]) ** 2, axis=-1)), axis=-1)
-    p_w = transform_points(ep.R_w_o, ep.t_w_o, sc.target.p_o)
-    uv_exact = jax.vmap(lambda R, t: project(sc.arm.camera, (p_w - t[None, :]) @ R))(h.R_w_c, h.t_w_c)
-    err, err_exact = dist(h.uv), dist(uv_exact)
+    err = jnp.max(jnp.sqrt(jnp.sum((h.uv - ep.uv_star[None]) ** 2, axis=-1)), axis=-1)
+    err_exact = exact_pixel_errors(sc, h.R_w_c, h.t_w_c)
     out = _common(
         d, err, err_exact, settings.dt, cfg.scenario.settle_px, h.z_est, h.z_true, h.z_valid, h.visible, h.v
     )

@@ -21,8 +21,13 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
 def pytest_collection_finish(session):
-    """Start the study tests' background processes as soon as they are selected,
-    so that their compiles overlap the other modules (tests/_study_jobs.py)."""
+    """Start the tune and study tests' background processes as soon as they are
+    selected, so that their compiles overlap the other modules
+    (tests/_tune_jobs.py, tests/_study_jobs.py)."""
+    if any(item.nodeid.startswith("tests/test_tune.py") for item in session.items):
+        from tests import _tune_jobs
+
+        _tune_jobs.start(jax.config.jax_compilation_cache_dir)
     if any(item.nodeid.startswith("tests/test_study.py") for item in session.items):
         import tempfile
         from pathlib import Path
@@ -44,6 +49,7 @@ def pytest_runtest_setup(item):
 
 
 def pytest_sessionfinish(session, exitstatus):
-    from tests import _study_jobs
+    from tests import _study_jobs, _tune_jobs
 
     _study_jobs.stop()
+    _tune_jobs.stop()

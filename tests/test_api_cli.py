@@ -14,6 +14,7 @@ from jaxservo.compare import CompareConfig, compare_with_opencv
 from jaxservo.paper import DepthTablesConfig
 from jaxservo.scenario import RunConfig
 from jaxservo.study import StudyConfig
+from jaxservo.tune import TuneConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -89,6 +90,7 @@ CONFIG_CLASSES = {
     "depth": DepthTablesConfig,
     "run": RunConfig,
     "sensitivity": StudyConfig,
+    "tune": TuneConfig,
 }
 
 

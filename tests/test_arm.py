@@ -168,7 +168,7 @@ def test_damped_joint_velocity_inverts_away_from_singularities(sc):
 def test_pi_law_and_anti_windup(xp):
     gains = PIGains(xp.asarray([10.0, 10.0]), xp.asarray([100.0, 100.0]))
     state = PIState(xp.asarray([0.01, 0.5]))
-    tau, new, sat = pi_torque(
+    tau, new, excess = pi_torque(
         gains,
         state,
         xp.asarray([1.0, 1.0]),
@@ -182,7 +182,9 @@ def test_pi_law_and_anti_windup(xp):
     np.testing.assert_allclose(float(tau[0]), 2.0 + 10 * 0.1 + 100 * (0.01 + 0.1 * 0.001), rtol=1e-12)
     np.testing.assert_allclose(float(new.integral[0]), 0.01 + 0.1 * 0.001, rtol=1e-12)
     # Joint 1: saturated at +5 with its error pushing further: the integral is held.
-    assert float(tau[1]) == 5.0 and bool(sat[1]) and not bool(sat[0])
+    assert float(tau[1]) == 5.0 and float(excess[0]) == 0.0
+    raw = 2.0 + 10 * 1.0 + 100 * (0.5 + 1.0 * 0.001)
+    np.testing.assert_allclose(float(excess[1]), raw - 5.0, rtol=1e-12)
     assert float(new.integral[1]) == 0.5
     # Saturated but the error pulls back: integrate.
     tau, new, _ = pi_torque(

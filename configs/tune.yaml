@@ -1,0 +1,43 @@
+# Gain tuning through the rollout: the paper's eye-in-hand experiment on the MJX
+# arm (15 s episodes, physics at 1 kHz, vision at 30 Hz, integer pixels), from
+# 16 initial poses. Adam tunes the constant vision gain lambda and one factor on
+# each of the PI loop's kp and ki (log-parameterised, 3 parameters) by
+# reverse-mode gradients through the whole episode (per-frame remat), then a
+# 5 x 5 x 5 grid over the same parameters (a factor 4 either way) on the same
+# scenarios is the baseline, and both run on 16 held-out poses.
+#   jaxservo tune configs/tune.yaml      (run again to resume)
+name: tune
+backend: arm
+scenario:
+  target: square
+  desired_depth: 0.30
+  duration: 15.0
+  camera_rate: 30.0
+  physics_dt: 0.001
+  rounding: true
+  noise_px: 0.0
+  depth_rule: paper
+  gain: {l0: 0.5, linf: 0.5, l0_slope: 0.0}
+  v_max: 0.25
+  w_max_deg: 30.0
+  settle_px: 1.0
+  compare_rules: false
+poses:
+  offset_xy_m: 0.03
+  offset_z_m: [-0.15, -0.05]
+  tilt_deg: 8.0
+  roll_deg: [-45.0, 45.0]
+  attempts: 4
+train_episodes: 16
+heldout_episodes: 16
+gain_form: constant
+tune_pi: scale
+loss:
+  velocity_weight: 0.1
+  image_weight: 1.0
+  image_margin_px: 40.0
+  torque_weight: 10.0
+optimizer: {name: adam, learning_rate: 0.15, steps: 25, schedule: cosine, final_fraction: 0.1, clip_norm: null}
+gradient: reverse
+grid: {points: 5, span: 4.0, batch: 8}
+seed: 0

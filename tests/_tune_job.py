@@ -1,0 +1,65 @@
+"""Background worker of tests/test_tune.py (started at collection by conftest.py,
+so its compiles use the second core while other modules run).
+
+  python -m tests._tune_job arm OUT.json   the arm's reverse-mode gradient against
+                                           central finite differences (float64)
+  python -m tests._tune_job f32 OUT.json   the camera's gradient in float32
+                                           (x64 off, as users run it)
+"""
+
+import dataclasses
+import json
+import os
+import sys
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import jax  # noqa: E402
+
+MODE, OUT = sys.argv[1], sys.argv[2]
+jax.config.update("jax_enable_x64", MODE == "arm")
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAXSERVO_JAX_CACHE"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxservo import config  # noqa: E402
+from jaxservo.tune import TuneConfig, batch_terms, initial_params, loss_and_grad  # noqa: E402
+from jaxservo.tune_runner import setup  # noqa: E402
+from tests._tune_configs import ARM, CAMERA, with_fixed_poses  # noqa: E402
+
+
+def main() -> None:
+    if MODE == "arm":
+        cfg = config.from_dict(TuneConfig, ARM)
+    else:
+        cfg = config.from_dict(TuneConfig, CAMERA)
+        cfg = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, dtype="float32"))
+    sc, batch, _ = setup(cfg)
+    if MODE == "f32":
+        batch = with_fixed_poses(sc, batch)
+    dtype = sc.arm.q_min.dtype
+    th = jnp.asarray(initial_params(cfg), dtype)
+    ev = jax.jit(lambda th: loss_and_grad(cfg, sc, th, batch))(th)
+    res = {
+        "dtype": str(dtype),
+        "x64": bool(jax.config.jax_enable_x64),
+        "loss": float(ev.loss),
+        "grad": np.asarray(ev.grad, np.float64).tolist(),
+        "grads": np.asarray(ev.grads, np.float64).tolist(),
+        "losses": np.asarray(ev.terms.loss, np.float64).tolist(),
+        "used": np.asarray(ev.used).tolist(),
+    }
+    if MODE == "arm":
+        f = jax.jit(lambda th: jnp.mean(batch_terms(cfg, sc, th, batch).loss))
+        h = 1e-5
+        fd = [float((f(th.at[i].add(h)) - f(th.at[i].add(-h))) / (2 * h)) for i in range(th.shape[0])]
+        res["fd"] = fd
+    with open(OUT, "w") as fh:
+        json.dump(res, fh)
+
+
+if __name__ == "__main__":
+    main()

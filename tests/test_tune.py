@@ -1,0 +1,234 @@
+"""Gain tuning through the rollout: parameters, configs, the masked gradient
+against finite differences and forward mode, the command end to end (tuned loss
+against the grid search, resume), float32, and the arm's gradient (background job)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+
+from jaxservo import config
+from jaxservo.cli import main as cli_main
+from jaxservo.config import ConfigError
+from jaxservo.tune import (
+    TuneConfig,
+    gains,
+    grid_points,
+    initial_params,
+    masked_mean,
+    param_names,
+    tuned_scenario,
+)
+from jaxservo.tune_runner import _compiled, run_tune, setup
+from tests import _tune_jobs
+from tests._tune_configs import CAMERA, with_fixed_poses
+
+#: Relative agreement the issue asks of the gradient and central differences (float64).
+FD_RTOL = 1e-3
+#: Reverse and forward mode compute the same derivative: agreement to rounding.
+MODE_RTOL = 1e-8
+#: The straight-through gradient with integer pixels against the exact pixels' one.
+STE_RTOL = 0.1
+#: float32 against float64 on the same 3 s camera episodes: losses and gradients.
+F32_LOSS_RTOL = 1e-3
+F32_RTOL = 2e-2
+
+
+@pytest.fixture(scope="module")
+def cam():
+    cfg = config.from_dict(TuneConfig, CAMERA)
+    sc, batch, heldout = setup(cfg)
+    return cfg, sc, batch
+
+
+def _rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def test_config_errors_name_the_field():
+    def err(d):
+        with pytest.raises(ConfigError) as e:
+            config.from_dict(TuneConfig, d)
+        return e.value.field
+
+    assert err({"gain_form": "adaptive"}) == "scenario.gain.l0"  # the default gain is constant
+    assert err({"scenario": {"gain": {"l0": 1.0, "linf": 0.5}}}) == "scenario.gain.l0"  # not constant
+    assert err({"backend": "camera", "tune_pi": "scale"}) == "tune_pi"
+    assert err({"optimizer": {"name": "adamax2"}}) == "optimizer.name"
+    assert err({"optimizer": {"learning_rate": 0.0}}) == "optimizer.learning_rate"
+    assert err({"grid": {"points": 1}}) == "grid.points"
+    assert err({"tune_pi": "per_joint"}) == "grid.points"  # 5^13 grid points
+    assert err({"scenario": {"joint_limits": True}}) == "scenario.joint_limits"
+    assert err({"loss": {"image_margin_px": 0.0}}) == "loss.image_margin_px"
+    assert err({"train_episodes": 0}) == "train_episodes"
+    assert err({"gradient": "backward"}) == "gradient"
+    assert err({"scenario": {"dtype": "float32"}}) == "scenario.depth_method"  # see test_float32_...
+    config.from_dict(TuneConfig, {"scenario": {"dtype": "float32", "depth_method": "refine"}})
+
+
+def test_parameters_round_trip():
+    """theta of the scenario's gains gives back those gains; every parameter is a
+    log, so any theta gives positive gains with l0 > linf."""
+    adaptive = config.from_dict(TuneConfig, CAMERA)
+    g = gains(adaptive, jnp.asarray(initial_params(adaptive)))
+    assert np.allclose([g.vision.l0, g.vision.linf, g.vision.l0_slope], [1.0, 0.4, 2.0], rtol=1e-14)
+    assert tuned_scenario(adaptive, initial_params(adaptive)) == adaptive.scenario
+    per_joint = config.from_dict(TuneConfig, {"tune_pi": "per_joint", "grid": {"points": 0}})
+    assert len(param_names(per_joint)) == 13
+    g = gains(per_joint, jnp.asarray(initial_params(per_joint)))
+    np.testing.assert_allclose(g.pi.kp, per_joint.scenario.kp, rtol=1e-14)
+    np.testing.assert_allclose(g.pi.ki, per_joint.scenario.ki, rtol=1e-14)
+    g = gains(adaptive, jnp.asarray([-30.0, -30.0, 5.0]))
+    assert float(g.vision.l0) > float(g.vision.linf) > 0
+    scale = config.from_dict(TuneConfig, {"tune_pi": "scale"})
+    g = gains(scale, jnp.asarray([0.0, np.log(2.0), np.log(0.5)]))
+    np.testing.assert_allclose(g.pi.kp, 2.0 * np.asarray(scale.scenario.kp), rtol=1e-14)
+    np.testing.assert_allclose(g.pi.ki, 0.5 * np.asarray(scale.scenario.ki), rtol=1e-14)
+    pts = grid_points(adaptive)
+    assert pts.shape == (27, 3)
+    np.testing.assert_allclose(pts[13], initial_params(adaptive), rtol=1e-14)  # the centre
+    np.testing.assert_allclose(np.exp(pts.max(0) - pts.min(0)), 4.0, rtol=1e-12)  # span 2 either way
+
+
+def test_masked_mean():
+    losses = jnp.asarray([1.0, jnp.nan, 3.0, 5.0])
+    grads = jnp.asarray([[1.0, 2.0], [0.0, 0.0], [3.0, jnp.inf], [5.0, 6.0]])
+    ok = jnp.asarray([True, True, True, False])
+    loss, grad, used = masked_mean(losses, grads, ok)
+    assert used.tolist() == [True, False, False, False]
+    assert float(loss) == 1.0 and grad.tolist() == [1.0, 2.0]
+    loss, grad, used = masked_mean(losses, grads, jnp.zeros(4, bool))
+    assert np.isnan(float(loss)) and grad.tolist() == [0.0, 0.0] and not bool(used.any())
+
+
+def test_gradient_matches_finite_differences_and_forward_mode(cam):
+    """float64, real pixels, no noise: the reverse-mode gradient through the
+    rollout (with per-step remat) agrees with central differences of the loss and
+    with forward mode (jax.jacfwd)."""
+    cfg, sc, batch = cam
+    th = jnp.asarray(initial_params(cfg))
+    ev = _compiled(cfg)[0](sc, th, batch)
+    assert bool(ev.used.all()) and np.all(np.isfinite(np.asarray(ev.grads)))
+    terms_fn = _compiled(cfg)[1]  # the forward batch the command evaluates with (one compile)
+    f = lambda th: jnp.mean(terms_fn(sc, th, batch).loss)  # noqa: E731
+    h = 1e-5
+    fd = np.asarray([(f(th.at[i].add(h)) - f(th.at[i].add(-h))) / (2 * h) for i in range(th.shape[0])])
+    assert abs(float(ev.loss) - float(f(th))) < 1e-12
+    assert _rel(ev.grad, fd) < FD_RTOL, (ev.grad, fd)
+    fwd = dataclasses.replace(cfg, gradient="forward")
+    ev_f = _compiled(fwd)[0](sc, th, batch)
+    assert _rel(ev.grad, ev_f.grad) < MODE_RTOL
+
+
+def test_rounding_passes_a_straight_through_gradient(cam):
+    """With integer pixels the loss is piecewise constant in the gains between
+    pixel flips; the straight-through gradient is finite and follows the exact
+    pixels' gradient (rounding moves each measurement by at most half a pixel)."""
+    cfg, sc, batch = cam
+    th = jnp.asarray(initial_params(cfg))
+    grad_fn = _compiled(cfg)[0]
+    rounded = batch._replace(
+        episodes=batch.episodes._replace(rounding=jnp.ones_like(batch.episodes.rounding))
+    )
+    ev, ev_r = grad_fn(sc, th, batch), grad_fn(sc, th, rounded)
+    assert bool(ev_r.used.all()) and np.all(np.isfinite(np.asarray(ev_r.grads)))
+    assert float(ev_r.loss) != float(ev.loss)  # the images were rounded
+    assert _rel(ev_r.grad, ev.grad) < STE_RTOL, (ev_r.grad, ev.grad)
+
+
+def test_non_finite_episode_is_masked_and_reported(cam):
+    """An episode whose rollout is not finite (a NaN initial pose) is left out of
+    the mean and the gradient, which equal those of the other episodes."""
+    cfg, sc, batch = cam
+    th = jnp.asarray(initial_params(cfg))
+    grad_fn = _compiled(cfg)[0]
+    ev = grad_fn(sc, th, batch)
+    bad = batch._replace(episodes=batch.episodes._replace(t_w_c=batch.episodes.t_w_c.at[1].set(jnp.nan)))
+    ev_bad = grad_fn(sc, th, bad)
+    assert ev_bad.used.tolist() == [True, False, True, True]
+    keep = np.asarray([0, 2, 3])
+    np.testing.assert_allclose(
+        float(ev_bad.loss), float(np.mean(np.asarray(ev.terms.loss)[keep])), rtol=1e-14
+    )
+    np.testing.assert_allclose(ev_bad.grad, np.mean(np.asarray(ev.grads)[keep], axis=0), rtol=1e-12)
+
+
+def test_tune_command_beats_grid_and_resumes(tmp_path, cam):
+    """``jaxservo tune`` end to end on the camera backend: Adam lowers the
+    training loss below the initial one and below the best point of a 3 x 3 x 3
+    grid over the same parameters with fewer rollouts; the tuned gains win on the
+    held-out scenarios; the files are there. A run interrupted after step 3 and
+    started again gives the same history."""
+    cfg, _, _ = cam
+    path = tmp_path / "tune.yaml"
+    path.write_text(yaml.safe_dump(config.to_dict(cfg)))
+    out = tmp_path / "full"
+    assert cli_main(["tune", str(path), "--out", str(out), "--no-progress"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["tuned_beats_grid"] is True
+    assert s["train_loss_tuned"] < s["grid_best_train_loss"] <= s["train_loss_initial"]
+    r = s["rollouts"]
+    assert r["tuning_rollouts"] < r["grid_rollouts"] and r["grid_points"] == 27
+    held = {row["gains"]: row for row in s["heldout"]}
+    assert held["tuned"]["loss"] < held["initial"]["loss"]
+    assert s["episodes_masked_max"] == 0
+    for f in ("config.yaml", "history.csv", "grid.csv", "tuned.yaml", "evaluation.txt", "loss_curve.png"):
+        assert (out / f).exists(), f
+    assert (out / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    tuned = config.from_dict(type(cfg.scenario), yaml.safe_load((out / "tuned.yaml").read_text()))
+    assert tuned.gain.l0 == pytest.approx(s["gains_tuned"]["gain"]["l0"])
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_3(k):
+        if k == 3:
+            raise Stop
+
+    part = tmp_path / "part"
+    with pytest.raises(Stop):
+        run_tune(cfg, part, progress=False, on_step=stop_at_3)
+    assert not (part / "summary.json").exists()
+    s2 = run_tune(cfg, part, progress=False)
+    import pandas as pd
+
+    a, b = pd.read_csv(out / "history.csv"), pd.read_csv(part / "history.csv")
+    pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"), rtol=1e-13)
+    assert s2["train_loss_tuned"] == pytest.approx(s["train_loss_tuned"], rel=1e-13)
+    other = dataclasses.replace(cfg, seed=4)
+    with pytest.raises(Exception, match="another config"):
+        run_tune(other, part, progress=False)
+
+
+@pytest.mark.timeout(600)
+def test_float32_gradient_matches_float64(cam):
+    """The camera tuning gradient in float32 (x64 off, its own process) is finite
+    and follows the float64 one, episode by episode, from the same initial poses.
+    (With the two-triplet solver, depth_method 'paper', two of these four
+    float32 gradients were off by 80-100 % while the losses agreed to 1e-5: the
+    P3P derivative near fronto-parallel views; TuneConfig refuses that combination.)"""
+    cfg, sc, batch = cam
+    res = _tune_jobs.result("f32")
+    assert res["dtype"] == "float32" and not res["x64"]
+    assert all(res["used"]) and np.all(np.isfinite(res["grads"]))
+    ev = _compiled(cfg)[0](sc, jnp.asarray(initial_params(cfg)), with_fixed_poses(sc, batch))
+    np.testing.assert_allclose(res["losses"], ev.terms.loss, rtol=F32_LOSS_RTOL)
+    for g32, g64 in zip(res["grads"], np.asarray(ev.grads), strict=True):
+        assert _rel(g32, g64) < F32_RTOL, (g32, g64)
+
+
+@pytest.mark.timeout(900)
+def test_arm_gradient_matches_finite_differences():
+    """Through the MJX arm (0.5 s at 1 kHz, two episodes, float64): the
+    reverse-mode gradient with per-frame remat with respect to the vision gain and
+    the PI scale factors agrees with central differences."""
+    res = _tune_jobs.result("arm")
+    assert res["x64"] and all(res["used"])
+    assert _rel(res["grad"], res["fd"]) < FD_RTOL, (res["grad"], res["fd"])
+    assert all(abs(g) > 0 for g in res["grad"])  # every parameter moves the loss
