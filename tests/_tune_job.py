@@ -5,6 +5,8 @@ so its compiles use the second core while other modules run).
                                            central finite differences (float64)
   python -m tests._tune_job f32 OUT.json   the camera's gradient in float32
                                            (x64 off, as users run it)
+  python -m tests._tune_job fwd OUT.json   the camera's gradient in forward mode
+                                           (jax.jacfwd, float64)
 """
 
 import dataclasses
@@ -17,7 +19,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 import jax  # noqa: E402
 
 MODE, OUT = sys.argv[1], sys.argv[2]
-jax.config.update("jax_enable_x64", MODE == "arm")
+jax.config.update("jax_enable_x64", MODE != "f32")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_compilation_cache_dir", os.environ["JAXSERVO_JAX_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
@@ -34,6 +36,8 @@ from tests._tune_configs import ARM, CAMERA, with_fixed_poses  # noqa: E402
 def main() -> None:
     if MODE == "arm":
         cfg = config.from_dict(TuneConfig, ARM)
+    elif MODE == "fwd":
+        cfg = dataclasses.replace(config.from_dict(TuneConfig, CAMERA), gradient="forward")
     else:
         cfg = config.from_dict(TuneConfig, CAMERA)
         cfg = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, dtype="float32"))

@@ -15,7 +15,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 _JOBS: dict = {}
 _LOCK = threading.Lock()
-MODES = ("arm", "f32")
+MODES = ("arm", "f32", "fwd")
 
 
 def start(cache: str) -> None:

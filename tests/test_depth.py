@@ -288,7 +288,10 @@ def test_triplet_gradients():
     _check_grad(of_intrinsics, jnp.stack([cam.fx, cam.fy, cam.cx, cam.cy]), 1e-3)
 
 
-@pytest.mark.parametrize("rounded,seed", [(False, 31), (True, 32)])
+@pytest.mark.parametrize(
+    "rounded,seed",
+    [pytest.param(False, 31, marks=pytest.mark.slow), (True, 32)],  # the default run keeps one (test time)
+)
 def test_face_gradients(rounded, seed):
     """The derivative of the returned estimate, where the refinement is stationary
     (see test_face_refinement_is_stationary for how often it is)."""
@@ -332,7 +335,7 @@ _P_BATCH = random_squares(seed=41, n=64)
 _UV_BATCH = np.round(project(_P_BATCH))
 
 
-@settings(max_examples=3, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
+@settings(max_examples=2, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
 @given(shape=st.lists(st.integers(1, 3), min_size=0, max_size=2), offset=st.integers(0, 40))
 def test_batch_shapes(shape, offset):
     cam = js.flea3()

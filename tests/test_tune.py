@@ -109,8 +109,8 @@ def test_masked_mean():
 
 def test_gradient_matches_finite_differences_and_forward_mode(cam):
     """float64, real pixels, no noise: the reverse-mode gradient through the
-    rollout (with per-step remat) agrees with central differences of the loss and
-    with forward mode (jax.jacfwd)."""
+    rollout (with per-step remat) agrees with central differences of the loss and,
+    episode by episode, with forward mode (jax.jacfwd, a background process)."""
     cfg, sc, batch = cam
     th = jnp.asarray(initial_params(cfg))
     ev = _compiled(cfg)[0](sc, th, batch)
@@ -121,9 +121,9 @@ def test_gradient_matches_finite_differences_and_forward_mode(cam):
     fd = np.asarray([(f(th.at[i].add(h)) - f(th.at[i].add(-h))) / (2 * h) for i in range(th.shape[0])])
     assert abs(float(ev.loss) - float(f(th))) < 1e-12
     assert _rel(ev.grad, fd) < FD_RTOL, (ev.grad, fd)
-    fwd = dataclasses.replace(cfg, gradient="forward")
-    ev_f = _compiled(fwd)[0](sc, th, batch)
-    assert _rel(ev.grad, ev_f.grad) < MODE_RTOL
+    res = _tune_jobs.result("fwd")  # the same config with gradient: forward, in its own process
+    assert res["x64"] and all(res["used"])
+    assert _rel(res["grads"], ev.grads) < MODE_RTOL
 
 
 def test_rounding_passes_a_straight_through_gradient(cam):
