@@ -212,12 +212,6 @@ def exact_image(arm: Arm, p_w: Array, R_w_c: Array, t_w_c: Array) -> Array:
     return project(arm.camera, (p_w - t_w_c[None, :]) @ R_w_c)
 
 
-def exact_pixel_error(arm: Arm, p_w: Array, uv_star: Array, R_w_c: Array, t_w_c: Array) -> Array:
-    """Largest vertex distance [px] of the exact image (no rounding, no noise) from ``uv_star``."""
-    uv = exact_image(arm, p_w, R_w_c, t_w_c)
-    return jnp.max(jnp.linalg.norm(uv - uv_star, axis=-1))
-
-
 def vision_law(episode: ArmEpisode, settings: ArmSettings, uv: Array, z_true: Array):
     """The controller's view of an image: ``(e (8,), L_hat (8, 6), z_est (4,), valid)``
     from its own camera model and face model."""
