@@ -79,8 +79,8 @@ class OptimizerConfig:
     of it (``optax.cosine_decay_schedule``); ``constant`` keeps it."""
 
     name: str = "adam"
-    learning_rate: float = 0.1
-    steps: int = 20
+    learning_rate: float = 0.15
+    steps: int = 25
     schedule: Literal["constant", "cosine"] = "cosine"
     final_fraction: float = 0.1
     clip_norm: float | None = None
@@ -129,7 +129,8 @@ class GridConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
-    """Gain tuning by gradient descent through the rollout (``configs/tune.yaml``).
+    """Gain tuning by gradient descent through the rollout. The defaults are
+    ``configs/tune.yaml``: the paper's arm scenario over 15 s.
 
     Attributes:
       name: a label for the results.
@@ -158,11 +159,13 @@ class TuneConfig:
     name: str = "tune"
     backend: Literal["camera", "arm"] = "arm"
     scenario: RunConfig = RunConfig(compare_rules=False, duration=15.0)
-    poses: PoseSampling = PoseSampling()
-    train_episodes: int = 64
-    heldout_episodes: int = 64
+    poses: PoseSampling = PoseSampling(
+        offset_xy_m=0.03, offset_z_m=(-0.15, -0.05), tilt_deg=8.0, roll_deg=(-45.0, 45.0)
+    )
+    train_episodes: int = 16
+    heldout_episodes: int = 16
     gain_form: Literal["constant", "adaptive"] = "constant"
-    tune_pi: Literal["none", "scale", "per_joint"] = "none"
+    tune_pi: Literal["none", "scale", "per_joint"] = "scale"
     loss: LossConfig = LossConfig()
     optimizer: OptimizerConfig = OptimizerConfig()
     gradient: Literal["reverse", "forward"] = "reverse"

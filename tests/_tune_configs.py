@@ -16,6 +16,7 @@ CAMERA = {
     "train_episodes": 4,
     "heldout_episodes": 4,
     "gain_form": "adaptive",
+    "tune_pi": "none",
     "optimizer": {"steps": 8, "learning_rate": 0.2},
     "grid": {"points": 3, "span": 2.0, "batch": 9},
     "seed": 3,

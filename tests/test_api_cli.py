@@ -104,6 +104,7 @@ def test_shipped_configs_load(name):
 def test_default_config_files_equal_built_in_defaults():
     assert cfgmod.load(DepthTablesConfig, ROOT / "configs/depth_tables.yaml") == DepthTablesConfig()
     assert cfgmod.load(RunConfig, ROOT / "configs/run.yaml") == RunConfig()
+    assert cfgmod.load(TuneConfig, ROOT / "configs/tune.yaml") == TuneConfig()
 
 
 def test_against_opencv_small():
