@@ -62,3 +62,13 @@ def write_npz(path: str | Path, arrays: dict) -> Path:
     with _atomic(path, "wb") as f:
         np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
     return Path(path)
+
+
+def claim_folder(out: str | Path, resolved: dict) -> bool:
+    """Write ``resolved`` to ``out/config.yaml`` if there is none; return whether
+    the folder's config equals ``resolved`` (so its results may be resumed)."""
+    saved = Path(out) / "config.yaml"
+    if not saved.exists():
+        write_yaml(saved, resolved)
+        return True
+    return yaml.safe_load(saved.read_text()) == json.loads(json.dumps(resolved))

@@ -34,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from jaxservo import config as cfgmod
-from jaxservo.io import _atomic, atomic_write_text, write_json, write_yaml
+from jaxservo.io import _atomic, atomic_write_text, claim_folder, write_json
 from jaxservo.scenario import build_scenario
 from jaxservo.study import (
     CONDITION_COLUMNS,
@@ -133,17 +133,10 @@ def _write_parquet(path: Path, table) -> None:
 
 
 def _check_folder(cfg: StudyConfig, out: Path) -> None:
-    saved = out / "config.yaml"
-    resolved = cfgmod.to_dict(cfg)
-    if saved.exists():
-        import yaml
-
-        if yaml.safe_load(saved.read_text()) != json.loads(json.dumps(resolved)):
-            raise StudyError(
-                f"{out} holds the results of another study (its config.yaml differs); use another folder"
-            )
-    else:
-        write_yaml(saved, resolved)
+    if not claim_folder(out, cfgmod.to_dict(cfg)):
+        raise StudyError(
+            f"{out} holds the results of another study (its config.yaml differs); use another folder"
+        )
 
 
 def run_study(

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo import config as cfgmod
-from jaxservo.io import _atomic, atomic_write_text, write_json, write_yaml
+from jaxservo.io import _atomic, atomic_write_text, claim_folder, write_json, write_yaml
 from jaxservo.scenario import build_scenario
 from jaxservo.tune import (
     LossTerms,
@@ -79,16 +79,10 @@ def setup(cfg: TuneConfig):
 
 
 def _check_folder(cfg: TuneConfig, out: Path) -> None:
-    path = out / "config.yaml"
-    mine = cfgmod.to_dict(cfg)
-    if path.exists():
-        import yaml
-
-        theirs = yaml.safe_load(path.read_text())
-        if theirs != json.loads(json.dumps(mine)):
-            raise TuneError(f"{out} holds a tuning run of another config ({path}); use another --out")
-    else:
-        write_yaml(path, mine)
+    if not claim_folder(out, cfgmod.to_dict(cfg)):
+        raise TuneError(
+            f"{out} holds a tuning run of another config ({out / 'config.yaml'}); use another --out"
+        )
 
 
 def _peak_rss_gb() -> float:
@@ -97,13 +91,20 @@ def _peak_rss_gb() -> float:
 
 def _term_row(terms: LossTerms, used: np.ndarray) -> dict:
     u = used.astype(bool)
-    m = lambda x: float(np.mean(np.asarray(x)[u])) if u.any() else float("nan")
-    return {
-        "feature": m(terms.feature),
-        "velocity": m(terms.velocity),
-        "image": m(terms.image),
-        "torque": m(terms.torque),
-    }
+    return {k: _mean(getattr(terms, k), u) for k in ("feature", "velocity", "image", "torque")}
+
+
+def _forward(cfg: TuneConfig, sc, theta, batch):
+    """The per-episode terms (numpy) of one theta on ``batch`` (the compiled
+    forward batch) and the episodes used: a start and a finite loss."""
+    fn = _compiled(cfg)[1]
+    t = jax.tree.map(np.asarray, fn(sc, jnp.asarray(theta, sc.arm.q_min.dtype), batch))
+    return t, np.asarray(batch.ok) & np.isfinite(t.loss)
+
+
+def _mean(x, used) -> float:
+    """Mean of ``x`` over the episodes ``used`` (NaN if none)."""
+    return float(np.mean(np.asarray(x)[used])) if used.any() else float("nan")
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
@@ -165,9 +166,7 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
                 "grad_norm": float(jnp.sqrt(jnp.sum(ev.grad**2))),
                 "masked": int(np.sum(np.asarray(batch.ok) & ~used)),
                 "start_failed": int(np.sum(~np.asarray(batch.ok))),
-                "converged": float(np.mean(np.asarray(ev.terms.settled)[used]))
-                if used.any()
-                else float("nan"),
+                "converged": _mean(ev.terms.settled, used),
                 "seconds": time.perf_counter() - t0,
                 **_theta_cols(cfg, theta),
             }
@@ -214,10 +213,10 @@ def grid_search(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True) ->
                 rows.append(
                     {
                         "point": g + i,
-                        "loss": float(np.mean(t.loss[used])) if used.any() else float("nan"),
+                        "loss": _mean(t.loss, used),
                         **_term_row(t, used),
                         "unfinite": int(np.sum(ok & ~np.isfinite(t.loss))),
-                        "converged": float(np.mean(t.settled[used])) if used.any() else float("nan"),
+                        "converged": _mean(t.settled, used),
                         "seconds": dt,
                         **_theta_cols(cfg, th[i]),
                     }
@@ -230,22 +229,17 @@ def grid_search(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True) ->
 def evaluate(cfg: TuneConfig, sc, batch, thetas: dict) -> list[dict]:
     """Each named theta on ``batch`` (forward): mean loss and terms, convergence
     rate, median settling time and final error over the episodes with a start."""
-    terms_fn = _compiled(cfg)[1]
-    dtype = sc.arm.q_min.dtype
-    ok = np.asarray(batch.ok)
     rows = []
     for name, th in thetas.items():
-        t = jax.tree.map(np.asarray, terms_fn(sc, jnp.asarray(th, dtype), batch))
-        used = ok & np.isfinite(t.loss)
-        settled = t.settled[used]
+        t, used = _forward(cfg, sc, th, batch)
         ts = t.settling_time[used]
         rows.append(
             {
                 "gains": name,
-                "loss": float(np.mean(t.loss[used])),
+                "loss": _mean(t.loss, used),
                 **_term_row(t, used),
                 "episodes": int(used.sum()),
-                "converged": float(np.mean(settled)),
+                "converged": _mean(t.settled, used),
                 "median_settling_time_s": float(np.median(ts)) if np.isfinite(ts).any() else float("inf"),
                 "median_final_error_px": float(np.median(t.final_error_px[used])),
                 **{k: v for k, v in natural(cfg, th).items() if k == "gain" or cfg.tune_pi != "none"},
@@ -284,12 +278,9 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
     t2 = time.perf_counter()
     rows = tr["rows"]
     # The last update's theta has not been evaluated yet: evaluate it (forward).
-    terms_fn = _compiled(cfg)[1]
-    last = jax.tree.map(np.asarray, terms_fn(sc, jnp.asarray(tr["theta_last"], sc.arm.q_min.dtype), batch))
+    last, last_used = _forward(cfg, sc, tr["theta_last"], batch)
     ok = np.asarray(batch.ok)
-    last_used = ok & np.isfinite(last.loss)
-    last_loss = float(np.mean(last.loss[last_used]))
-    losses = [r["loss"] for r in rows] + [last_loss]
+    losses = [r["loss"] for r in rows] + [_mean(last.loss, last_used)]
     thetas = [np.asarray([r[n] for n in param_names(cfg)]) for r in rows] + [tr["theta_last"]]
     best = int(np.nanargmin(losses))
     theta_tuned = thetas[best]
