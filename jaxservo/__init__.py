@@ -3,8 +3,10 @@
 Depth of feature points from a known geometric model (the paper's equations
 (17)-(19)), a pinhole camera model, known object models, the IBVS law, a
 batched free-flying camera, the paper's eye-in-hand arm in MJX, and Monte Carlo
-studies over both (``StudyConfig``, ``run_study``) and gain tuning by gradient
-descent through the rollout (``TuneConfig``, ``run_tune``). Every numerical
+studies over both (``StudyConfig``, ``run_study``), gain tuning by gradient
+descent through the rollout (``TuneConfig``, ``run_tune``), and rendered images
+with OpenCV vertex detection in the loop (``Renderer``, ``detect_square``,
+``run_vision_depth``, ``servo_from_images``). Every numerical
 function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
@@ -33,6 +35,7 @@ from jaxservo.camera import (
     rotation_mujoco_to_camera,
     twist_mujoco_to_camera,
 )
+from jaxservo.config import ConfigError
 from jaxservo.depth import (
     DepthResult,
     TwoTripletResult,
@@ -43,6 +46,7 @@ from jaxservo.depth import (
     triplet_from_rays,
     two_triplet_depths,
 )
+from jaxservo.detect import Detection, DetectorConfig, detect_square
 from jaxservo.geometry import (
     FACE_PAIRS,
     TRIPLET_123,
@@ -68,6 +72,7 @@ from jaxservo.ibvs import (
 )
 from jaxservo.joint_control import PIGains, PIState, pi_torque
 from jaxservo.p3p import p3p_candidates
+from jaxservo.render import Renderer, RenderError, gl_backend
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
 from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
@@ -79,6 +84,7 @@ from jaxservo.study_runner import StudyError, condition_summary, load_study, run
 from jaxservo.transforms import se3_exp, so3_exp, so3_log, transform_points
 from jaxservo.tune import LossConfig, TuneConfig, episode_loss, loss_and_grad
 from jaxservo.tune_runner import TuneError, load_tune, run_tune
+from jaxservo.vision import VisionDepthConfig, VisionServoConfig, run_vision_depth, servo_from_images
 
 __version__ = "0.1.0"
 
@@ -89,11 +95,14 @@ __all__ = [
     "ArmRollout",
     "ArmSettings",
     "Camera",
+    "ConfigError",
     "Controller",
     "ControllerState",
     "Cuboid",
     "DEPTH_RULES",
     "DepthResult",
+    "Detection",
+    "DetectorConfig",
     "Episode",
     "FACE_PAIRS",
     "Gain",
@@ -103,6 +112,8 @@ __all__ = [
     "PIState",
     "PoseSampling",
     "Rectangle",
+    "RenderError",
+    "Renderer",
     "Rollout",
     "RunConfig",
     "ServoSettings",
@@ -115,6 +126,8 @@ __all__ = [
     "TuneError",
     "TwoTripletResult",
     "VISP",
+    "VisionDepthConfig",
+    "VisionServoConfig",
     "build_scenario",
     "camera_jacobian",
     "camera_to_mujoco",
@@ -123,12 +136,14 @@ __all__ = [
     "denormalize",
     "depth_from_face",
     "depth_from_triplet",
+    "detect_square",
     "episode_loss",
     "episode_metrics",
     "episodes_from",
     "estimated_interaction",
     "face_points",
     "flea3",
+    "gl_backend",
     "ibvs_controller",
     "in_view",
     "interaction_matrix",
@@ -158,10 +173,12 @@ __all__ = [
     "run_scenario",
     "run_study",
     "run_tune",
+    "run_vision_depth",
     "sample_face_points",
     "sample_face_pose",
     "saturate",
     "se3_exp",
+    "servo_from_images",
     "so3_exp",
     "so3_log",
     "solve_ik",

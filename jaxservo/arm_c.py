@@ -63,7 +63,23 @@ def c_controller(arm: Arm, target: Target, settings: ArmSettings) -> CController
     return CController(jax.jit(first), jax.jit(frame))
 
 
-def _camera_jacobian_c(m, d, flange_site: int, flange_body: int, R_f_c, t_f_c) -> np.ndarray:
+def c_frame_physics(
+    m: mujoco.MjModel, d: mujoco.MjData, gains: PIGains, pi, qd_ref: np.ndarray, tau_max: np.ndarray, n: int
+):
+    """``n`` physics steps of MuJoCo C under the PI law holding ``qd_ref`` (nv,).
+    Changes ``d`` in place; returns the PI state."""
+    dt = m.opt.timestep
+    for _ in range(n):
+        mujoco.mj_step1(m, d)
+        tau, pi, _ = pi_torque(gains, pi, qd_ref, d.qvel, d.qfrc_bias, tau_max, dt, xp=np)
+        d.ctrl[:] = tau
+        mujoco.mj_step2(m, d)
+    return pi
+
+
+def c_camera_jacobian(m, d, flange_site: int, flange_body: int, R_f_c, t_f_c) -> np.ndarray:
+    """(6, nv) camera Jacobian from ``mj_jac`` (as :func:`jaxservo.arm.camera_jacobian`);
+    needs ``mj_kinematics`` and ``mj_comPos`` of ``d``."""
     R_w_f = d.site_xmat[flange_site].reshape(3, 3)
     p = d.site_xpos[flange_site] + R_w_f @ t_f_c
     jacp = np.zeros((3, m.nv))
@@ -98,12 +114,11 @@ def rollout_c(
     pi = pi_init(m.nv, np.float64, xp=np)
     tau_max = np.asarray(arm.tau_max)
     R_f_c, t_f_c = np.asarray(episode.R_f_c_model), np.asarray(episode.t_f_c_model)
-    dt = m.opt.timestep
     out = {k: [] for k in CHistory._fields}
     for k in range(frames):
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
-        J_c = _camera_jacobian_c(m, d, arm.flange_site, arm.flange_body, R_f_c, t_f_c)
+        J_c = c_camera_jacobian(m, d, arm.flange_site, arm.flange_body, R_f_c, t_f_c)
         qd_ref, v_c, uv, state = ctrl.frame(
             episode, state, d.site_xmat[eye].reshape(3, 3), d.site_xpos[eye].copy(), J_c, keys[k]
         )
@@ -112,9 +127,5 @@ def rollout_c(
         out["qd"].append(d.qvel.copy())
         out["uv"].append(np.asarray(uv))
         out["v_c"].append(np.asarray(v_c))
-        for _ in range(n):
-            mujoco.mj_step1(m, d)
-            tau, pi, _ = pi_torque(gains, pi, qd_ref, d.qvel, d.qfrc_bias, tau_max, dt, xp=np)
-            d.ctrl[:] = tau
-            mujoco.mj_step2(m, d)
+        pi = c_frame_physics(m, d, gains, pi, qd_ref, tau_max, n)
     return CHistory(**{k: np.asarray(v) for k, v in out.items()})

@@ -7,6 +7,8 @@
       [--coordinator HOST:PORT --num-processes P --process-id I]   over processes
   jaxservo merge DIR                                   merge a study folder's chunks
   jaxservo tune [FILE] [--out DIR]                     tune the gains through the rollout (optax)
+  jaxservo vision depth [--config FILE] [--out DIR]    Tables VII-VIII from rendered images
+  jaxservo vision servo [--config FILE] [--out DIR]    an arm episode with rendered images in the loop
 
 Each command runs its built-in default configuration when no ``--config`` is
 given, prints its results, and writes them with the resolved ``config.yaml``
@@ -218,6 +220,33 @@ def _tune(args) -> int:
     return 0
 
 
+def _vision(args) -> int:
+    from jaxservo import config as cfgmod
+    from jaxservo.render import RenderError
+    from jaxservo.vision import VisionDepthConfig, VisionServoConfig
+
+    cls = VisionDepthConfig if args.job == "depth" else VisionServoConfig
+    cfg = _load_config(args, cls)
+    if cfg is None:
+        return 2
+    _setup_jax("float64")
+    from jaxservo import vision_runner
+
+    out = _out_dir(args.out, f"vision-{args.job}")
+    print(f"vision {args.job}: writing to {out}", flush=True)
+    job = vision_runner.run_depth_job if args.job == "depth" else vision_runner.run_servo_job
+    try:
+        res = job(cfg, out, _progress)
+    except (RenderError, cfgmod.ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(res["text"])
+    for f in res["figures"]:
+        print(f"figure: {out / f}")
+    print(f"results: {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="jaxservo", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -249,6 +278,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default: results/tune-NAME; the same folder resumes)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=_tune)
+    p = sub.add_parser("vision", help="rendered images and OpenCV vertex detection in the loop")
+    p.add_argument(
+        "job",
+        choices=("depth", "servo"),
+        help="depth: Tables VII-VIII from images; servo: a closed-loop episode",
+    )
+    p.add_argument("--config", help="YAML VisionDepthConfig or VisionServoConfig (default: the built-in one)")
+    p.add_argument("--out", help="output folder (default: results/vision-JOB-TIMESTAMP)")
+    p.set_defaults(fn=_vision)
     p = sub.add_parser("merge", help="merge and summarise a study folder's chunks")
     p.add_argument("dir", help="the study folder")
     p.set_defaults(fn=_merge)

@@ -223,3 +223,126 @@ def tune_figures(losses, initial: float, grid_best: float | None, out: str | Pat
     ax.legend(fontsize=8)
     ax.set_title("Gain tuning through the rollout")
     return [_save(fig, out / "loss_curve.png")]
+
+
+# --------------------------------------------------------------------------- camera images
+
+#: BGR colours of vertices 1-4 in camera images (OpenCV drawing order is BGR).
+_VERTEX_BGR = ((180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214))
+
+
+def camera_overlay(
+    image: np.ndarray, uv: np.ndarray | None, uv_star: np.ndarray, text: str = ""
+) -> np.ndarray:
+    """A BGR copy of the RGB ``image`` with the detected vertices ``uv`` (4, 2)
+    (circles, labelled 1-4; ``None`` or NaN when not detected) and the desired
+    ones ``uv_star`` (crosses) drawn, and ``text`` at the top left."""
+    import cv2
+
+    out = np.ascontiguousarray(image[:, :, ::-1])
+    scale = max(1, round(out.shape[0] / 512))
+    for i, (u, v) in enumerate(np.asarray(uv_star)):
+        cv2.drawMarker(out, (round(u), round(v)), _VERTEX_BGR[i], cv2.MARKER_CROSS, 14 * scale, scale)
+    if uv is not None and np.all(np.isfinite(uv)):
+        for i, (u, v) in enumerate(np.asarray(uv)):
+            cv2.circle(out, (round(u), round(v)), 6 * scale, _VERTEX_BGR[i], scale, cv2.LINE_AA)
+            cv2.putText(
+                out,
+                str(i + 1),
+                (round(u) + 8 * scale, round(v) - 8 * scale),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.5 * scale,
+                _VERTEX_BGR[i],
+                scale,
+                cv2.LINE_AA,
+            )
+    if text:
+        cv2.putText(
+            out,
+            text,
+            (10 * scale, 24 * scale),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.6 * scale,
+            (0, 0, 200),
+            scale,
+            cv2.LINE_AA,
+        )
+    return out
+
+
+def image_strip(tiles: list[np.ndarray], path: str | Path, *, columns: int = 4, width: int = 400) -> Path:
+    """Tile BGR images (each scaled to ``width`` px wide) into one PNG, ``columns`` per row."""
+    import cv2
+
+    small = [
+        cv2.resize(t, (width, round(t.shape[0] * width / t.shape[1])), interpolation=cv2.INTER_AREA)
+        for t in tiles
+    ]
+    h = small[0].shape[0]
+    rows = -(-len(small) // columns)
+    sheet = np.full((rows * h, min(columns, len(small)) * width, 3), 255, np.uint8)
+    for i, t in enumerate(small):
+        r, c = divmod(i, columns)
+        sheet[r * h : (r + 1) * h, c * width : (c + 1) * width] = t
+    path = Path(path)
+    if not cv2.imwrite(str(path), sheet):
+        raise OSError(f"could not write {path}")
+    return path
+
+
+class VideoSink:
+    """An MP4 file (``mp4v``) written frame by frame from BGR images (a context manager)."""
+
+    def __init__(self, path: str | Path, fps: float, size: tuple[int, int]):
+        import cv2
+
+        self.path, self.size = Path(path), size
+        self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+        if not self._w.isOpened():
+            raise OSError(f"OpenCV cannot write an MP4 video to {self.path}")
+
+    def write(self, bgr: np.ndarray) -> None:
+        import cv2
+
+        if (bgr.shape[1], bgr.shape[0]) != self.size:
+            bgr = cv2.resize(bgr, self.size, interpolation=cv2.INTER_AREA)
+        self._w.write(bgr)
+
+    def __enter__(self) -> VideoSink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._w.release()
+
+
+def vision_servo_figure(h: dict, mjx: dict, uv_star: np.ndarray, settle_px: float, out: str | Path) -> Path:
+    """Pixel error against time (the image loop and the MJX runs ``mjx``, a dict
+    label -> ArmHistory as NumPy arrays) and the image trajectories of the image
+    loop and the first MJX run, in one PNG (``images_vs_mjx.png``)."""
+    plt = _pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    a.semilogy(h["t"], np.maximum(h["true_pixel_error"], 1e-3), label="images: true image")
+    a.semilogy(
+        h["t"],
+        np.maximum(np.where(np.isfinite(h["pixel_error"]), h["pixel_error"], np.nan), 1e-3),
+        label="images: detected",
+        alpha=0.7,
+    )
+    for label, mh in mjx.items():
+        a.semilogy(mh.t, np.maximum(mh.pixel_error, 1e-3), "--", label=f"MJX: {label}", lw=1)
+    a.axhline(settle_px, color="grey", lw=0.8)
+    a.set_xlabel("t [s]")
+    a.set_ylabel("largest vertex error [px] (floor 1e-3)")
+    a.legend(fontsize=8)
+    first = next(iter(mjx.values()), None)
+    for i in range(4):
+        b.plot(h["uv"][:, i, 0], h["uv"][:, i, 1], color=VERTEX_COLORS[i], label=f"vertex {i + 1} (images)")
+        if first is not None:
+            b.plot(first.uv_exact[:, i, 0], first.uv_exact[:, i, 1], "--", color=VERTEX_COLORS[i], lw=0.8)
+        b.plot(*uv_star[i], "x", color=VERTEX_COLORS[i])
+    b.invert_yaxis()
+    b.set_aspect("equal")
+    b.set_xlabel("u [px]")
+    b.set_ylabel("v [px]")
+    b.set_title("image trajectories" + (f" (dashed: MJX, {next(iter(mjx))})" if mjx else ""))
+    return _save(fig, Path(out) / "images_vs_mjx.png")

@@ -15,6 +15,7 @@ from jaxservo.paper import DepthTablesConfig
 from jaxservo.scenario import RunConfig
 from jaxservo.study import StudyConfig
 from jaxservo.tune import TuneConfig
+from jaxservo.vision import VisionDepthConfig, VisionServoConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -91,12 +92,15 @@ CONFIG_CLASSES = {
     "run": RunConfig,
     "sensitivity": StudyConfig,
     "tune": TuneConfig,
+    "vision_depth": VisionDepthConfig,
+    "vision_servo": VisionServoConfig,
 }
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
 def test_shipped_configs_load(name):
-    cls = CONFIG_CLASSES[name.split("_")[0].split(".")[0]]
+    stem = name.removesuffix(".yaml")
+    cls = CONFIG_CLASSES.get(stem) or CONFIG_CLASSES[stem.split("_")[0]]
     cfg = cfgmod.load(cls, ROOT / "configs" / name)
     assert cfgmod.from_dict(cls, cfgmod.to_dict(cfg)) == cfg
 
@@ -105,6 +109,8 @@ def test_default_config_files_equal_built_in_defaults():
     assert cfgmod.load(DepthTablesConfig, ROOT / "configs/depth_tables.yaml") == DepthTablesConfig()
     assert cfgmod.load(RunConfig, ROOT / "configs/run.yaml") == RunConfig()
     assert cfgmod.load(TuneConfig, ROOT / "configs/tune.yaml") == TuneConfig()
+    assert cfgmod.load(VisionDepthConfig, ROOT / "configs/vision_depth.yaml") == VisionDepthConfig()
+    assert cfgmod.load(VisionServoConfig, ROOT / "configs/vision_servo.yaml") == VisionServoConfig()
 
 
 def test_against_opencv_small():

@@ -1,0 +1,313 @@
+"""Sub-pixel detection and labelling of the square's four vertices in an image
+(paper section IV-B: "detected and labelled using computer vision techniques").
+
+Pipeline (OpenCV, NumPy; no JAX):
+
+1. grey levels, Otsu's threshold, the outer contours of the dark regions
+   (``cv2.findContours``, not their holes);
+2. candidates: convex quadrilaterals (``cv2.approxPolyDP``) of at least
+   ``min_area_px``, away from the image border, darker inside than around;
+3. sub-pixel edges: along each side, the grey-level profile across the edge
+   (bilinear, ``cv2.remap``) is normalized between the square's inside and the
+   plate outside, and the edge lies where the area under it says (the area is
+   kept by any blur: pixel integration, multisampling, interpolation; the
+   half-level cut is not, by up to 0.09 px); a total-least-squares line is fitted
+   to the cuts of each side, and adjacent lines intersect at the vertices
+   (perspective keeps the square's sides straight: no lens distortion);
+4. labels 1-4 as the model's (:func:`jaxservo.square`: 1 a corner, 2 and 3
+   its neighbours, 4 opposite 1). The image orientation of the cycle
+   1 -> 2 -> 4 -> 3 is fixed by seeing the face from its front; which corner is
+   vertex 1 comes from the white marker dot near it (the shipped MJCF's
+   ``marker``), or, without a marker, from a reference image of the labelled
+   vertices (the previous frame's, or the desired image), whichever cyclic
+   labelling is nearest.
+
+A failure is a :class:`Detection` with ``ok = False``, ``uv`` all NaN and a
+``reason``; nothing is made up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from jaxservo.config import require
+
+#: Cycle positions of the labels: going round the square, 1 -> 2 -> 4 -> 3.
+CYCLE_LABELS = (0, 1, 3, 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectorConfig:
+    """Settings of :func:`detect_square`.
+
+    Attributes:
+      min_area_px: smallest square image area [px^2].
+      border_px: candidates closer than this to the image border are refused [px].
+      min_contrast: smallest grey-level difference between inside and outside.
+      band_px: half-length of the cross-edge profile [px] (capped at a fifth of the side).
+      edge_margin: fraction of each side left out at either end (near the vertices).
+      max_line_rms_px: largest rms distance of a side's edge points to its line [px].
+      max_corner_shift_px: largest distance from the polygon's corner to the refined vertex [px].
+      marker_fraction: where the vertex-1 marker lies, from vertex 1 towards the
+        centre, as a fraction of the half-diagonal; ``None``: no marker.
+      marker_radius_fraction: the marker's radius as a fraction of the side (for
+        the sampling window).
+    """
+
+    min_area_px: float = 200.0
+    border_px: float = 3.0
+    min_contrast: float = 40.0
+    band_px: float = 4.0
+    edge_margin: float = 0.15
+    max_line_rms_px: float = 0.35
+    max_corner_shift_px: float = 3.0
+    marker_fraction: float | None = 0.45
+    marker_radius_fraction: float = 0.075
+
+    def check(self, prefix: str = "") -> None:
+        p = prefix
+        require(self.min_area_px > 0, p + "min_area_px", "a positive area [px^2]", self.min_area_px)
+        require(self.border_px >= 0, p + "border_px", "a margin >= 0 [px]", self.border_px)
+        require(
+            0 < self.min_contrast < 255, p + "min_contrast", "a grey level in (0, 255)", self.min_contrast
+        )
+        require(self.band_px >= 1, p + "band_px", "a half-length >= 1 px", self.band_px)
+        require(0 <= self.edge_margin < 0.5, p + "edge_margin", "a fraction in [0, 0.5)", self.edge_margin)
+        require(
+            self.max_line_rms_px > 0, p + "max_line_rms_px", "a positive distance [px]", self.max_line_rms_px
+        )
+        require(
+            self.max_corner_shift_px > 0,
+            p + "max_corner_shift_px",
+            "a positive distance [px]",
+            self.max_corner_shift_px,
+        )
+        require(
+            self.marker_fraction is None or 0 < self.marker_fraction < 1,
+            p + "marker_fraction",
+            "a fraction in (0, 1), or null for no marker",
+            self.marker_fraction,
+        )
+        require(
+            0 < self.marker_radius_fraction < 0.25,
+            p + "marker_radius_fraction",
+            "a fraction in (0, 0.25)",
+            self.marker_radius_fraction,
+        )
+
+
+class Detection(NamedTuple):
+    """The result of :func:`detect_square`.
+
+    Attributes:
+      ok: the four vertices were found and labelled.
+      uv: (4, 2) pixels of vertices 1-4 (NaN when not ``ok``).
+      reason: why not ``ok`` ("" when ``ok``).
+      label_source: ``marker`` or ``reference`` (how vertex 1 was found), or "".
+      line_rms_px: (4,) rms distance of each side's edge points to its line [px].
+      contrast: grey-level difference between the plate and the square.
+    """
+
+    ok: bool
+    uv: np.ndarray
+    reason: str
+    label_source: str = ""
+    line_rms_px: np.ndarray = np.full(4, np.nan)
+    contrast: float = float("nan")
+
+
+def _fail(reason: str) -> Detection:
+    return Detection(False, np.full((4, 2), np.nan), reason)
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 3:
+        return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    return np.ascontiguousarray(image)
+
+
+def _signed_area(p: np.ndarray) -> float:
+    """Shoelace sum of a polygon (n, 2) in (u, v) pixels (v down)."""
+    return 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
+
+
+def _candidates(grey: np.ndarray, cfg: DetectorConfig) -> list[np.ndarray]:
+    h, w = grey.shape
+    _, binary = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
+    # outer boundaries only (level 0 of RETR_CCOMP): not the holes, such as the marker's
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    out = []
+    for c, (_, _, _, parent) in zip(contours, hierarchy[0] if hierarchy is not None else [], strict=True):
+        if parent != -1:
+            continue
+        area = cv2.contourArea(c)
+        if area < cfg.min_area_px:
+            continue
+        poly = cv2.approxPolyDP(c, 0.03 * cv2.arcLength(c, True), True).reshape(-1, 2).astype(np.float64)
+        if len(poly) != 4 or not cv2.isContourConvex(poly.astype(np.int32).reshape(-1, 1, 2)):
+            continue
+        x, y = c[:, 0, 0], c[:, 0, 1]
+        b = cfg.border_px
+        if x.min() < b or y.min() < b or x.max() > w - 1 - b or y.max() > h - 1 - b:
+            continue
+        out.append(poly)
+    return out
+
+
+def _sample(grey_f: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear grey levels at (..., 2) pixel positions (u, v)."""
+    flat = pts.reshape(-1, 2).astype(np.float32)
+    n = len(flat)
+    cols = min(n, 1024)  # cv2.remap wants maps under 32767 on a side
+    rows = -(-n // cols)
+    maps = np.zeros((rows * cols, 2), np.float32)
+    maps[:n] = flat
+    vals = cv2.remap(
+        grey_f,
+        maps[:, 0].reshape(rows, cols),
+        maps[:, 1].reshape(rows, cols),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return vals.reshape(-1)[:n].reshape(pts.shape[:-1])
+
+
+def _fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Total least squares: (point on the line, unit normal, rms distance)."""
+    c = points.mean(axis=0)
+    _, s, vt = np.linalg.svd(points - c, full_matrices=False)
+    n = vt[-1]
+    return c, n, float(s[-1] / np.sqrt(len(points)))
+
+
+def _refine(grey_f: np.ndarray, poly: np.ndarray, cfg: DetectorConfig):
+    """Sub-pixel vertices (4, 2) of a convex quadrilateral ``poly`` (cycle order),
+    or a failure reason."""
+    centre = poly.mean(axis=0)
+    sides = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
+    band = min(cfg.band_px, 0.2 * sides.min())
+    r = np.arange(-band, band + 1e-9, 0.25)  # along the outward normal [px]
+    lines, rms, contrast = [], [], []
+    for k in range(4):
+        a, b = poly[k], poly[(k + 1) % 4]
+        t = (b - a) / np.linalg.norm(b - a)
+        n = np.array([t[1], -t[0]])
+        if np.dot(n, 0.5 * (a + b) - centre) < 0:
+            n = -n
+        s = np.linspace(cfg.edge_margin, 1 - cfg.edge_margin, max(8, int(sides[k])))
+        base = a[None, :] + s[:, None] * (b - a)[None, :]
+        prof = _sample(grey_f, base[:, None, :] + r[None, :, None] * n[None, None, :])  # (S, R)
+        inside, outside = prof[:, :3].mean(axis=1), prof[:, -3:].mean(axis=1)
+        good = outside - inside >= cfg.min_contrast
+        if good.sum() < 4:
+            return None, f"side {k + 1}: too few edge points with contrast >= {cfg.min_contrast:g}"
+        idx = np.nonzero(good)[0]
+        # The edge's offset along the normal is the area under the darkness
+        # profile (1 inside, 0 outside): blurring a step by any normalized kernel
+        # (pixel box, multisampling, bilinear sampling) keeps that area, so the
+        # estimate is unbiased where the half-level cut of a box-filtered edge
+        # is off by up to 0.09 px.
+        dark = (outside[idx, None] - prof[idx]) / (outside[idx] - inside[idx])[:, None]
+        cut = r[0] + np.sum(0.5 * (dark[:, 1:] + dark[:, :-1]) * np.diff(r)[None, :], axis=1)
+        pts = base[idx] + cut[:, None] * n[None, :]
+        c, nrm, e = _fit_line(pts)
+        lines.append((c, nrm))
+        rms.append(e)
+        contrast.append(float(np.median(outside[idx] - inside[idx])))
+    rms = np.asarray(rms)
+    if rms.max() > cfg.max_line_rms_px:
+        return None, f"edge points off a straight line (rms {rms.max():.2f} px > {cfg.max_line_rms_px:g})"
+    corners = np.empty((4, 2))
+    for k in range(4):  # vertex k is where side k-1 meets side k
+        (c0, n0), (c1, n1) = lines[k - 1], lines[k]
+        A = np.stack([n0, n1])
+        if abs(np.linalg.det(A)) < 1e-6:
+            return None, "two adjacent sides are parallel"
+        corners[k] = np.linalg.solve(A, np.array([n0 @ c0, n1 @ c1]))
+    shift = np.linalg.norm(corners - poly, axis=1).max()
+    if shift > cfg.max_corner_shift_px:
+        return None, f"refined vertices moved {shift:.1f} px from the contour's corners"
+    return (corners, rms, float(np.median(contrast))), ""
+
+
+def _diagonal_centre(p: np.ndarray) -> np.ndarray:
+    """Intersection of the diagonals p0-p2 and p1-p3 (the image of the centre)."""
+    d0, d1 = p[2] - p[0], p[3] - p[1]
+    A = np.stack([d0, -d1], axis=1)
+    s = np.linalg.solve(A, p[1] - p[0])
+    return p[0] + s[0] * d0
+
+
+def _marker_corner(grey_f: np.ndarray, cyc: np.ndarray, cfg: DetectorConfig) -> int | None:
+    """Cycle index of the corner with the bright marker, or None if not clear-cut."""
+    centre = _diagonal_centre(cyc)
+    side = np.linalg.norm(np.roll(cyc, -1, axis=0) - cyc, axis=1).min()
+    rad = max(0.5, 0.4 * cfg.marker_radius_fraction * side)
+    offs = np.stack(np.meshgrid(np.linspace(-rad, rad, 3), np.linspace(-rad, rad, 3)), -1).reshape(-1, 2)
+    spots = cyc + cfg.marker_fraction * (centre - cyc)
+    level = _sample(grey_f, spots[:, None, :] + offs[None, :, :]).mean(axis=1)
+    inside = _sample(grey_f, 0.5 * (cyc + centre)).reshape(-1)  # between marker and centre: dark
+    outside = _sample(grey_f, cyc + 0.15 * (cyc - centre)).reshape(-1)  # on the plate
+    half = 0.5 * (np.median(inside) + np.median(outside))
+    bright = np.nonzero(level > half)[0]
+    return int(bright[0]) if len(bright) == 1 else None
+
+
+def label_cycle(cyc: np.ndarray, first: int) -> np.ndarray:
+    """Vertices 1-4 (4, 2) from a cycle (4, 2) in the model's orientation whose
+    entry ``first`` is vertex 1."""
+    uv = np.empty((4, 2))
+    for pos, label in enumerate(CYCLE_LABELS):
+        uv[label] = cyc[(first + pos) % 4]
+    return uv
+
+
+def label_by_reference(cyc: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The cyclic labelling of ``cyc`` nearest ``reference`` (4, 2), vertices 1-4."""
+    options = [label_cycle(cyc, k) for k in range(4)]
+    return min(options, key=lambda uv: float(np.sum((uv - reference) ** 2)))
+
+
+def detect_square(
+    image: np.ndarray,
+    cfg: DetectorConfig = DetectorConfig(),
+    *,
+    reference: np.ndarray | None = None,
+) -> Detection:
+    """The square's vertices 1-4 in ``image`` ((H, W, 3) RGB or (H, W) grey, uint8).
+
+    ``reference`` (4, 2) [px]: labelled vertices to keep the labels of (the
+    previous frame's) when the vertex-1 marker is absent or unclear. Exactly one
+    candidate quadrilateral must be found; otherwise, or when the sub-pixel fit
+    fails, the result is not ``ok`` and says why.
+    """
+    grey = _grey(image)
+    cands = _candidates(grey, cfg)
+    if not cands:
+        return _fail("no dark convex quadrilateral of the minimum area away from the image border")
+    grey_f = grey.astype(np.float32)
+    found = []
+    for poly in cands:
+        res, why = _refine(grey_f, poly, cfg)
+        if res is not None:
+            found.append(res)
+    if not found:
+        return _fail(why)
+    if len(found) > 1:
+        return _fail(f"{len(found)} candidate squares in the image")
+    corners, rms, contrast = found[0]
+    # the model's orientation: cycle 1 -> 2 -> 4 -> 3 has a negative shoelace sum (v down)
+    if _signed_area(corners) > 0:
+        corners, rms = corners[::-1].copy(), rms[::-1].copy()
+    first = None if cfg.marker_fraction is None else _marker_corner(grey_f, corners, cfg)
+    if first is not None:
+        return Detection(True, label_cycle(corners, first), "", "marker", rms, contrast)
+    if reference is not None:
+        return Detection(
+            True, label_by_reference(corners, np.asarray(reference, float)), "", "reference", rms, contrast
+        )
+    return _fail("vertex 1 not identified: no clear marker and no reference labels")

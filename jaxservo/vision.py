@@ -1,0 +1,526 @@
+"""The image in the loop (paper section IV-B): depth from detected vertices in
+rendered images, and a closed-loop episode driven by them.
+
+- :func:`run_vision_depth` places the 2 cm square at the paper's three depth
+  ranges with random tilts, renders it (:mod:`jaxservo.render`), detects its
+  vertices (:mod:`jaxservo.detect`) and estimates depths from triplets (1, 2, 3)
+  and (1, 2, 4) (Tables VII-VIII). The same poses are also solved from the
+  rounded projection (the measurement model of the batched studies) and from
+  the exact projection, so the detection error and the rounding model are
+  compared on the same problems.
+- :func:`servo_from_images` runs one arm episode on MuJoCo C whose camera
+  frames are rendered and detected; jaxservo's compiled depth estimation and
+  control (:func:`jaxservo.sim_arm.vision_step`) act on the detected vertices.
+  The desired image is taught from a rendered image at the desired pose, as a
+  real robot would be taught.
+
+Rendering and detection are NumPy / OpenGL, not JAX: these functions are the
+reference against which the batched, jit-compiled studies are checked, not a
+part of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from jaxservo.arm import load_mj_model
+from jaxservo.arm_c import c_camera_jacobian, c_frame_physics
+from jaxservo.camera import project, rotation_mujoco_to_camera
+from jaxservo.config import ConfigError, require
+from jaxservo.depth import two_triplet_depths
+from jaxservo.detect import Detection, DetectorConfig, detect_square
+from jaxservo.geometry import square
+from jaxservo.joint_control import PIGains, pi_init
+from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT, _stats
+from jaxservo.render import Renderer
+from jaxservo.sampling import sample_face_pose
+from jaxservo.scenario import RunConfig, build_scenario, run_scenario
+from jaxservo.sim_arm import settling, vision_init, vision_step
+from jaxservo.transforms import transform_points
+
+#: The sampled face faces the camera at R_c_o = I with its normal away from it;
+#: the MJCF target's normal (+z) points at the camera: turn by pi about x.
+_FLIP = np.diag([1.0, -1.0, -1.0])
+#: Standard deviation of the rounding error per coordinate (uniform on +-0.5 px).
+ROUNDING_RMS_PX = math.sqrt(1.0 / 12.0)
+
+
+# --------------------------------------------------------------------------- depth experiment
+
+
+@dataclasses.dataclass(frozen=True)
+class VisionDepthConfig:
+    """Tables VII-VIII from rendered images. Saved with its results.
+
+    Attributes:
+      depth_ranges: [min, max] depth of the square's centre [m], one per experiment.
+      poses_per_range: random poses per range.
+      max_tilt_deg: largest tilt away from fronto-parallel [deg] (random axis);
+        the square also turns by a uniform angle about its normal.
+      centre_fraction: the square's centre projects into this central fraction
+        of the image.
+      detector: the vertex detector's settings.
+      supersample: render at this many times the resolution and average
+        (:class:`jaxservo.render.Renderer`); 1: the renderer's 4x multisampling alone.
+      seed: PRNG seed of the poses.
+    """
+
+    depth_ranges: tuple[tuple[float, float], ...] = PAPER_DEPTH_RANGES
+    poses_per_range: int = 200
+    max_tilt_deg: float = 30.0
+    centre_fraction: float = 0.6
+    detector: DetectorConfig = DetectorConfig()
+    supersample: int = 2
+    seed: int = 0
+
+    def check(self, prefix: str = "") -> None:
+        p = prefix
+        require(len(self.depth_ranges) > 0, p + "depth_ranges", "at least one range", self.depth_ranges)
+        for i, (lo, hi) in enumerate(self.depth_ranges):
+            require(0.1 <= lo <= hi <= 1.5, f"{p}depth_ranges[{i}]", "0.1 <= min <= max <= 1.5 m", [lo, hi])
+        require(self.poses_per_range > 0, p + "poses_per_range", "a positive integer", self.poses_per_range)
+        require(0 <= self.max_tilt_deg < 60, p + "max_tilt_deg", "an angle in [0, 60) deg", self.max_tilt_deg)
+        require(
+            0 < self.centre_fraction <= 0.8,
+            p + "centre_fraction",
+            "a fraction in (0, 0.8]",
+            self.centre_fraction,
+        )
+        self.detector.check(p + "detector.")
+        require(self.supersample in (1, 2, 3, 4), p + "supersample", "1, 2, 3 or 4", self.supersample)
+
+
+def target_poses(cfg: VisionDepthConfig, arm, key, depth_range) -> tuple[np.ndarray, np.ndarray]:
+    """``poses_per_range`` random poses ``(R_c_o (n, 3, 3), t_c_o (n, 3))`` of the
+    MJCF square (normal towards the camera) in one depth range."""
+    one = lambda k: sample_face_pose(  # noqa: E731
+        k,
+        arm.camera,
+        depth_range=depth_range,
+        max_tilt=math.radians(cfg.max_tilt_deg),
+        centre_fraction=cfg.centre_fraction,
+    )
+    R, t = jax.vmap(one)(jax.random.split(key, cfg.poses_per_range))
+    return np.asarray(R) @ _FLIP, np.asarray(t)
+
+
+def _two_triplet_solver(camera, face):
+    def solve(uv):
+        r = two_triplet_depths(camera, uv, face)
+        return r.result.z, r.result.valid, r.relative_difference
+
+    return jax.jit(jax.vmap(solve))
+
+
+def _depth_rows(z, valid, rel, z_true) -> dict:
+    err = (z / z_true - 1)[valid]
+    d = rel[valid]
+    return {
+        "valid_rate": float(valid.mean()),
+        "depth_error": _stats(err),
+        "depth_error_mean": float(err.mean()) if err.size else float("nan"),
+        "triplet_difference": {
+            "vertex_1": _stats(d[:, 0]),
+            "vertex_2": _stats(d[:, 1]),
+            "max": float(d.max()) if d.size else float("nan"),
+            "fraction_above_paper_max": float(np.mean(d.max(axis=1) > 0.0122)) if d.size else float("nan"),
+        },
+    }
+
+
+def _pixel_rows(e: np.ndarray) -> dict:
+    """Statistics of pixel errors ``e`` (n, 4, 2)."""
+    vertex = np.linalg.norm(e, axis=-1)
+    return {
+        "rms_per_coordinate_px": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+        "mean_px": e.reshape(-1, 2).mean(axis=0).tolist() if e.size else [float("nan")] * 2,
+        "vertex_error_px": _stats(vertex),
+    }
+
+
+def run_vision_depth(
+    cfg: VisionDepthConfig,
+    renderer: Renderer,
+    arm,
+    progress: Callable[[str], None] | None = None,
+    on_image: Callable[[int, int, np.ndarray, Detection, np.ndarray], None] | None = None,
+) -> dict:
+    """The experiment of :class:`VisionDepthConfig` (see the module docstring).
+
+    ``arm``: :func:`jaxservo.make_arm` of the renderer's model (its camera and
+    target pose). ``on_image(range, pose, image, detection, uv_true)`` sees every
+    rendered image. Returns a dict of numbers per depth range.
+    """
+    cam = arm.camera
+    face = square(0.02)
+    p_o = np.asarray(face.vertices(), np.float64)
+    R_w_o, t_w_o = np.asarray(arm.R_w_o[0], np.float64), np.asarray(arm.t_w_o[0], np.float64)
+    solve = _two_triplet_solver(cam, face)
+    key = jax.random.PRNGKey(cfg.seed)
+    out = []
+    for e, (lo, hi) in enumerate(cfg.depth_ranges):
+        R_c_o, t_c_o = target_poses(cfg, arm, jax.random.fold_in(key, e), (lo, hi))
+        p_c = np.einsum("nij,kj->nki", R_c_o, p_o) + t_c_o[:, None, :]
+        uv_true = np.asarray(jax.vmap(lambda p: project(cam, p))(jnp.asarray(p_c)))
+        det_uv = np.full_like(uv_true, np.nan)
+        ok = np.zeros(len(p_c), bool)
+        reasons: dict[str, int] = {}
+        t0 = time.perf_counter()
+        for i in range(len(p_c)):
+            R_w_c = R_w_o @ R_c_o[i].T
+            image = renderer.render_at(R_w_c, t_w_o - R_w_c @ t_c_o[i])
+            det = detect_square(image, cfg.detector)
+            ok[i] = det.ok
+            if det.ok:
+                det_uv[i] = det.uv
+            else:
+                reasons[det.reason] = reasons.get(det.reason, 0) + 1
+            if on_image is not None:
+                on_image(e, i, image, det, uv_true[i])
+            if progress and ((i + 1) % 50 == 0 or i + 1 == len(p_c)):
+                rate = (i + 1) / (time.perf_counter() - t0)
+                progress(
+                    f"range {e + 1}/{len(cfg.depth_ranges)} [{lo}, {hi}] m: {i + 1}/{len(p_c)} images, {rate:.0f}/s"
+                )
+        z_true = p_c[..., 2]
+        rounded = np.round(uv_true)
+        rows = {}
+        for name, uv in (("detected", det_uv[ok]), ("rounded", rounded[ok]), ("exact", uv_true[ok])):
+            z, valid, rel = (np.asarray(x) for x in solve(jnp.asarray(uv)))
+            rows[name] = _depth_rows(z, valid, rel, z_true[ok])
+        det_err = det_uv[ok] - uv_true[ok]
+        rnd_err = rounded[ok] - uv_true[ok]
+        det_px, rnd_px = _pixel_rows(det_err), _pixel_rows(rnd_err)
+        ratio = lambda a, b: a / b if b > 0 else float("inf")  # noqa: E731
+        out.append(
+            {
+                "depth_range": [lo, hi],
+                "poses": int(len(p_c)),
+                "detected": int(ok.sum()),
+                "failures": reasons,
+                "pixel_error": {
+                    "detection": det_px,
+                    "rounding_model": rnd_px,
+                    "rounding_over_detection_rms": ratio(
+                        rnd_px["rms_per_coordinate_px"], det_px["rms_per_coordinate_px"]
+                    ),
+                },
+                "depth": rows,
+                "rounding_over_detection_depth_rms": ratio(
+                    rows["rounded"]["depth_error"].get("rms", float("nan")),
+                    rows["detected"]["depth_error"].get("rms", float("nan")),
+                ),
+                "rounding_over_detection_triplet_difference_median": ratio(
+                    rows["rounded"]["triplet_difference"]["vertex_1"].get("median", float("nan")),
+                    rows["detected"]["triplet_difference"]["vertex_1"].get("median", float("nan")),
+                ),
+            }
+        )
+    return {"experiments": out, "paper_table_viii_percent": PAPER_TABLE_VIII_PERCENT}
+
+
+def format_vision_depth(res: dict) -> str:
+    """Text tables of :func:`run_vision_depth`."""
+    lines = [
+        "Vertex detection in rendered images against the projected truth (pixels)",
+        "",
+        f"{'range [m]':13} {'found':>9} | {'det rms/coord':>13} {'bias u, v':>15} {'p99':>6} {'max':>6}"
+        f" | {'round rms':>9} {'max':>6} | {'round/det':>9}",
+    ]
+    lines.append("-" * len(lines[-1]))
+    for ex in res["experiments"]:
+        d, r = ex["pixel_error"]["detection"], ex["pixel_error"]["rounding_model"]
+        lo, hi = ex["depth_range"]
+        lines.append(
+            f"[{lo:.2f}, {hi:.2f}]  {ex['detected']:>4}/{ex['poses']:<4} | {d['rms_per_coordinate_px']:13.4f}"
+            f" {d['mean_px'][0]:+7.4f},{d['mean_px'][1]:+7.4f} {d['vertex_error_px'].get('p99', float('nan')):6.3f}"
+            f" {d['vertex_error_px'].get('max', float('nan')):6.3f} | {r['rms_per_coordinate_px']:9.4f}"
+            f" {r['vertex_error_px'].get('max', float('nan')):6.3f} | {ex['pixel_error']['rounding_over_detection_rms']:9.1f}"
+        )
+    lines += [
+        "",
+        "Depth from triplets (1,2,3) and (1,2,4) (relative, %): detected vertices, the rounding model, exact pixels",
+        "",
+        f"{'range [m]':13} {'input':9} | {'valid':>6} {'rms':>7} {'bias':>7} {'max':>7} | {'diff v1 med':>11}"
+        f" {'v2 med':>7} {'max':>7} {'>1.22%':>7}",
+    ]
+    lines.append("-" * len(lines[-1]))
+    for ex in res["experiments"]:
+        lo, hi = ex["depth_range"]
+        for name in ("detected", "rounded", "exact"):
+            row = ex["depth"][name]
+            de, td = row["depth_error"], row["triplet_difference"]
+            lines.append(
+                f"[{lo:.2f}, {hi:.2f}]  {name:9} | {100 * row['valid_rate']:5.1f}% {100 * de.get('rms', float('nan')):7.4f}"
+                f" {100 * row['depth_error_mean']:+7.4f} {100 * de.get('max', float('nan')):7.4f} |"
+                f" {100 * td['vertex_1'].get('median', float('nan')):11.4f} {100 * td['vertex_2'].get('median', float('nan')):7.4f}"
+                f" {100 * td['max']:7.4f} {100 * td['fraction_above_paper_max']:6.1f}%"
+            )
+    pv = res["paper_table_viii_percent"]
+    lines.append(f"paper Table VIII, vertex 1: {pv['vertex_1']} %, vertex 2: {pv['vertex_2']} % (max 1.22 %)")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- closed loop
+
+
+@dataclasses.dataclass(frozen=True)
+class VisionServoConfig:
+    """One arm episode with rendered images in the loop. Saved with its results.
+
+    Attributes:
+      scenario: the arm scenario (the paper's by default). ``rounding`` and
+        ``noise_px`` apply only to the batched MJX run it is compared with; the
+        image loop measures by detection.
+      detector: the vertex detector's settings.
+      supersample: as :class:`VisionDepthConfig`'s.
+      compare_mjx: also run the scenario's batched MJX rollout and compare.
+      strip_frames: camera frames in the image strip (``strip.png``).
+      video: write ``camera.mp4`` (every frame, detected and desired vertices drawn).
+      video_scale: the video's size relative to the camera image.
+    """
+
+    scenario: RunConfig = RunConfig(compare_rules=False)
+    detector: DetectorConfig = DetectorConfig()
+    supersample: int = 2
+    compare_mjx: bool = True
+    strip_frames: int = 8
+    video: bool = True
+    video_scale: float = 0.5
+
+    def check(self, prefix: str = "") -> None:
+        p = prefix
+        self.scenario.check(p + "scenario.")
+        require(
+            self.scenario.target == "square",
+            p + "scenario.target",
+            "square (the detector's target)",
+            self.scenario.target,
+        )
+        require(self.scenario.dtype == "float64", p + "scenario.dtype", "float64", self.scenario.dtype)
+        self.detector.check(p + "detector.")
+        require(self.supersample in (1, 2, 3, 4), p + "supersample", "1, 2, 3 or 4", self.supersample)
+        require(1 <= self.strip_frames <= 32, p + "strip_frames", "1 to 32 frames", self.strip_frames)
+        require(0.1 <= self.video_scale <= 1.0, p + "video_scale", "a scale in [0.1, 1]", self.video_scale)
+
+
+class _Compiled:
+    """The jaxservo vision functions the image loop calls, compiled once per process."""
+
+    first = staticmethod(jax.jit(vision_init, static_argnames="settings"))
+    step = staticmethod(jax.jit(vision_step, static_argnames=("settings", "frame_dt")))
+
+
+def _c_camera_pose(m, d, site: int) -> tuple[np.ndarray, np.ndarray]:
+    R_mj = d.site_xmat[site].reshape(3, 3)
+    return np.asarray(rotation_mujoco_to_camera(jnp.asarray(R_mj))), d.site_xpos[site].copy()
+
+
+def servo_from_images(
+    cfg: VisionServoConfig,
+    renderer: Renderer,
+    progress: Callable[[str], None] | None = None,
+    on_frame: Callable[[int, np.ndarray, Detection, np.ndarray], None] | None = None,
+) -> tuple[dict, dict]:
+    """Run the episode of ``cfg.scenario`` with rendered, detected images.
+
+    ``renderer`` must render the model of the scenario (the shipped MJCF).
+    ``on_frame(k, image, detection, uv_star)`` sees every camera frame.
+    Returns ``(summary, history)``: the summary's numbers and per-frame NumPy
+    arrays (``t``, ``uv`` detected, ``uv_exact`` projected truth, ``detected``,
+    ``pixel_error``, ``true_pixel_error``, ``q``, ``v_c``, ``z_est``, ``z_true``).
+    A frame whose detection fails stops the arm (zero joint-velocity reference)
+    and is counted; a failed first or desired image raises :class:`ConfigError`.
+    """
+    sc_cfg = cfg.scenario
+    sc = build_scenario(sc_cfg)
+    arm, episode = sc.arm, sc.episode
+    m = load_mj_model(joint_limits=sc_cfg.joint_limits, timestep=sc_cfg.physics_dt)
+    settings = sc_cfg.settings()
+    n = settings.steps_per_frame(arm.dt)
+    frame_dt = n * arm.dt
+    frames = sc_cfg.frames(arm)
+    p_w = np.asarray(transform_points(episode.R_w_o, episode.t_w_o, sc.target.p_o))
+    d = mujoco.MjData(m)
+    eye = arm.eye_site
+
+    def view(q, reference):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        R_w_c, t_w_c = _c_camera_pose(m, d, eye)
+        p_c = (p_w - t_w_c) @ R_w_c
+        image = renderer.render(d.qpos)
+        return image, detect_square(image, cfg.detector, reference=reference), p_c
+
+    q_star = np.asarray(sc.q_star, np.float64)
+    image, det_star, _ = view(q_star, np.asarray(episode.uv_star))
+    if not det_star.ok:
+        raise ConfigError(
+            "scenario.desired_depth", "a desired view in which the square is detected", det_star.reason
+        )
+    uv_star_projected = np.asarray(episode.uv_star)
+    episode = episode._replace(uv_star=jnp.asarray(det_star.uv))
+
+    q0 = np.asarray(episode.q0, np.float64)
+    d.qvel[:] = 0.0
+    image, det, p_c = view(q0, None)
+    if not det.ok:
+        raise ConfigError(
+            "scenario.initial_offset", "an initial view in which the square is detected", det.reason
+        )
+    state = _Compiled.first(episode, settings, jnp.asarray(det.uv), jnp.asarray(p_c[:, 2]))
+    gains = PIGains(np.asarray(episode.pi.kp), np.asarray(episode.pi.ki))
+    pi = pi_init(m.nv, np.float64, xp=np)
+    tau_max = np.asarray(arm.tau_max)
+    R_f_c, t_f_c = np.asarray(episode.R_f_c_model), np.asarray(episode.t_f_c_model)
+    cam = arm.camera
+    hist = {k: [] for k in ("t", "uv", "uv_exact", "detected", "q", "v_c", "z_est", "z_true")}
+    uv_prev = det.uv
+    t0 = time.perf_counter()
+    timing = {"render": 0.0, "detect": 0.0, "control": 0.0, "physics": 0.0}
+    for k in range(frames):
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        R_w_c, t_w_c = _c_camera_pose(m, d, eye)
+        p_c = (p_w - t_w_c) @ R_w_c
+        ta = time.perf_counter()
+        image = renderer.render(d.qpos)
+        tb = time.perf_counter()
+        det = detect_square(image, cfg.detector, reference=uv_prev)
+        tc = time.perf_counter()
+        if det.ok:
+            J_c = c_camera_jacobian(m, d, arm.flange_site, arm.flange_body, R_f_c, t_f_c)
+            qd_ref, v_c, z_est, _, _, state = _Compiled.step(
+                episode, settings, state, jnp.asarray(det.uv), jnp.asarray(p_c[:, 2]), J_c, frame_dt
+            )
+            qd_ref, v_c, z_est = np.asarray(qd_ref), np.asarray(v_c), np.asarray(z_est)
+            uv_prev = det.uv
+        else:
+            qd_ref, v_c, z_est = np.zeros(m.nv), np.zeros(6), np.full(4, np.nan)
+        td = time.perf_counter()
+        for name, v in (
+            ("t", k * frame_dt),
+            ("uv", det.uv),
+            ("uv_exact", np.asarray(project(cam, jnp.asarray(p_c)))),
+            ("detected", det.ok),
+            ("q", d.qpos.copy()),
+            ("v_c", v_c),
+            ("z_est", z_est),
+            ("z_true", p_c[:, 2]),
+        ):
+            hist[name].append(v)
+        if on_frame is not None:
+            on_frame(k, image, det, np.asarray(episode.uv_star))
+        pi = c_frame_physics(m, d, gains, pi, qd_ref, tau_max, n)
+        te = time.perf_counter()
+        for name, dt in (
+            ("render", tb - ta),
+            ("detect", tc - tb),
+            ("control", td - tc),
+            ("physics", te - td),
+        ):
+            timing[name] += dt
+        if progress and ((k + 1) % 60 == 0 or k + 1 == frames):
+            progress(f"frame {k + 1}/{frames}, {(k + 1) / (time.perf_counter() - t0):.1f} frames/s")
+    h = {k: np.asarray(v) for k, v in hist.items()}
+    uv_star = np.asarray(episode.uv_star)
+    h["pixel_error"] = np.where(
+        h["detected"], np.linalg.norm(h["uv"] - uv_star, axis=-1).max(axis=-1), np.inf
+    )
+    h["true_pixel_error"] = np.linalg.norm(h["uv_exact"] - uv_star, axis=-1).max(axis=-1)
+    settled, t_settle = settling(jnp.asarray(h["pixel_error"]), settings.settle_px, frame_dt)
+    det_err = (h["uv"] - h["uv_exact"])[h["detected"]]
+    summary = {
+        "frames": frames,
+        "frame_dt_s": frame_dt,
+        "detection_failures": int((~h["detected"]).sum()),
+        "desired_image": {
+            "detected_px": uv_star.tolist(),
+            "projected_px": uv_star_projected.tolist() if not sc_cfg.rounding else None,
+            "rounded_projection_px": uv_star_projected.tolist() if sc_cfg.rounding else None,
+            "detected_minus_projection_max_px": float(np.abs(uv_star - uv_star_projected).max()),
+        },
+        "initial_pixel_error_px": float(h["pixel_error"][0]),
+        "final_pixel_error_px": float(h["pixel_error"][-1]),
+        "final_true_pixel_error_px": float(h["true_pixel_error"][-1]),
+        "settled": bool(settled),
+        "settling_time_s": float(t_settle),
+        "detection_error_px": {
+            "rms_per_coordinate": float(np.sqrt(np.mean(det_err**2))) if det_err.size else float("nan"),
+            "max_vertex": float(np.linalg.norm(det_err, axis=-1).max()) if det_err.size else float("nan"),
+        },
+        "timing_s": {**timing, "total": time.perf_counter() - t0},
+    }
+    return summary, h
+
+
+def compare_with_mjx(cfg: VisionServoConfig, summary: dict, h: dict, progress=None):
+    """The scenario's batched MJX rollout beside the image loop, twice: with the
+    scenario's measurement model (rounding and noise as configured: the
+    studies' model of the image) and with exact projections. For each: settling,
+    final errors and the largest differences of the image and joint
+    trajectories. Returns ``(numbers by run, ArmHistory by run as NumPy
+    arrays)``; the runs are ``configured`` and ``exact``."""
+    runs = {
+        "configured": cfg.scenario,
+        "exact": dataclasses.replace(cfg.scenario, rounding=False, noise_px=0.0),
+    }
+    out, histories = {}, {}
+    for name, sc_cfg in runs.items():
+        mjx_summary, main = run_scenario(sc_cfg, progress or (lambda s: None))
+        mh = histories[name] = main.history
+        k = min(len(mh.t), len(h["t"]))
+        ok = h["detected"][:k]
+        d_uv = np.linalg.norm(h["uv"][:k][ok] - mh.uv[:k][ok], axis=-1).max(axis=-1)
+        d_exact = np.linalg.norm(h["uv_exact"][:k] - mh.uv_exact[:k], axis=-1).max(axis=-1)
+        out[name] = {
+            "rounding": sc_cfg.rounding,
+            "noise_px": sc_cfg.noise_px,
+            "mjx_settled": mjx_summary["settled"],
+            "mjx_settling_time_s": mjx_summary["settling_time_s"],
+            "settling_time_difference_s": summary["settling_time_s"] - mjx_summary["settling_time_s"],
+            "mjx_final_pixel_error_px": mjx_summary["final_pixel_error_px"],
+            "mjx_final_true_pixel_error_px": float(mh.true_pixel_error[-1]),
+            "max_image_difference_px": float(d_exact.max()),
+            "max_measured_image_difference_px": float(d_uv.max()) if d_uv.size else float("nan"),
+            "max_joint_difference_rad": float(np.abs(h["q"][:k] - mh.q[:k]).max()),
+            "final_joint_difference_rad": float(np.abs(h["q"][k - 1] - mh.q[k - 1]).max()),
+        }
+    return out, histories
+
+
+def format_servo(summary: dict) -> str:
+    """A short text summary of :func:`servo_from_images` (and the MJX comparison)."""
+    s = summary
+    lines = [
+        f"image loop: {s['frames']} frames, {s['detection_failures']} failed detections;"
+        f" detection error rms {s['detection_error_px']['rms_per_coordinate']:.3f} px per coordinate,"
+        f" max {s['detection_error_px']['max_vertex']:.3f} px",
+        f"desired image taught from a rendered image: {s['desired_image']['detected_minus_projection_max_px']:.3f} px"
+        " from the projection used by the MJX run at most",
+        f"pixel error {s['initial_pixel_error_px']:.1f} px -> {s['final_pixel_error_px']:.3f} px (true image:"
+        f" {s['final_true_pixel_error_px']:.3f} px); settled: {s['settled']}, in {s['settling_time_s']:.2f} s",
+        "time: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing_s"].items()),
+    ]
+    for c in s.get("mjx", {}).values():
+        model = ("rounded" if c["rounding"] else "exact") + " projections"
+        if c["noise_px"]:
+            model += f", noise {c['noise_px']} px"
+        lines += [
+            f"batched MJX run ({model}):"
+            f" settled {c['mjx_settled']} in {c['mjx_settling_time_s']:.2f} s (images {c['settling_time_difference_s']:+.2f} s),"
+            f" final {c['mjx_final_pixel_error_px']:.3f} px measured, {c['mjx_final_true_pixel_error_px']:.3f} px true",
+            f"  largest differences, images against it: true image {c['max_image_difference_px']:.2f} px,"
+            f" measured {c['max_measured_image_difference_px']:.2f} px, joints {c['max_joint_difference_rad']:.2e} rad"
+            f" (final {c['final_joint_difference_rad']:.2e} rad)",
+        ]
+    return "\n".join(lines)
