@@ -119,9 +119,7 @@ def test_camera_jacobian_matches_finite_differences_and_mj_jac(sc):
     d.qpos[:] = np.asarray(q)
     mujoco.mj_kinematics(m, d)
     mujoco.mj_comPos(m, d)
-    Jc = arm_c._camera_jacobian_c(
-        m, d, arm.flange_site, arm.flange_body, np.asarray(R_f_c), np.asarray(t_f_c)
-    )
+    Jc = arm_c.c_camera_jacobian(m, d, arm.flange_site, arm.flange_body, np.asarray(R_f_c), np.asarray(t_f_c))
     np.testing.assert_allclose(np.asarray(J), Jc, atol=1e-12)
 
 

@@ -158,6 +158,8 @@ def test_gl_backend_and_errors(monkeypatch):
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     with pytest.raises(render.RenderError, match="no_such_platform"):
         render.gl_backend.__wrapped__(("no_such_platform",))
+    # the fallback: the first platform that makes a context wins
+    assert render.gl_backend.__wrapped__(("no_such_platform", "egl")) == "egl"
     with pytest.raises(render.RenderError, match="unknown OpenGL platform"):
         render._gl_context("glx", 8, 8)
     with pytest.raises(render.RenderError, match="supersample"):
