@@ -290,3 +290,40 @@ def test_vision_command_names_a_bad_field(tmp_path, capsys, job, yaml_text, fiel
     p.write_text(yaml_text)
     assert main(["vision", job, "--config", str(p), "--out", str(tmp_path / "o")]) == 2
     assert f"'{field}'" in capsys.readouterr().err
+
+
+class _Blinking:
+    """A renderer whose eye camera shows a blank image at the loop's frames in
+    ``blank``, or always; the first two calls are the desired and initial images."""
+
+    def __init__(self, renderer, blank=None):
+        self.r, self.blank, self.calls = renderer, blank, -3
+
+    def render(self, q):
+        self.calls += 1
+        image = self.r.render(q)
+        if self.blank is None or self.calls in self.blank:
+            return np.full_like(image, 200)
+        return image
+
+
+def test_servo_counts_failed_detections_and_stops_the_arm(scene):
+    from jaxservo.vision import servo_from_images
+
+    m, arm, r = scene
+    sc_cfg = RunConfig(
+        duration=1.0,
+        initial_offset=(0.01, -0.01, -0.05),
+        initial_rotation_deg=(2.0, -2.0, 15.0),
+        gain=GainConfig(2.0, 2.0),
+        compare_rules=False,
+    )
+    cfg = VisionServoConfig(scenario=sc_cfg, supersample=1, compare_mjx=False)
+    s, h = servo_from_images(cfg, _Blinking(r, blank={10, 11, 12}))
+    assert s["detection_failures"] == 3
+    np.testing.assert_array_equal(np.nonzero(~h["detected"])[0], [10, 11, 12])
+    assert np.isnan(h["uv"][10:13]).all() and not np.isnan(h["uv"][9]).any()
+    np.testing.assert_array_equal(h["v_c"][10:13], 0.0)  # no command without an image
+    assert np.isinf(h["pixel_error"][10:13]).all()
+    with pytest.raises(js.ConfigError, match="scenario.desired_depth"):
+        servo_from_images(cfg, _Blinking(r))
