@@ -257,10 +257,8 @@ def test_servo_from_images_matches_the_c_loop(scene, tmp_path):
     diff = np.linalg.norm(h["uv_exact"] - c.uv, axis=-1).max(axis=-1)
     c_err = np.linalg.norm(c.uv - np.asarray(sc.episode.uv_star), axis=-1).max(axis=-1)
     print(
-        "true-image difference every 15 frames:",
-        np.round(diff[::15], 3),
-        "joints",
-        np.abs(h["q"] - c.q).max(),
+        f"transient {diff[c_err > 5.0].max():.3f} px, episode {diff.max():.3f} px,"
+        f" joints {np.abs(h['q'] - c.q).max():.2e} rad"
     )
     assert diff[c_err > 5.0].max() < LOOP_TRANSIENT_TOL
     assert diff.max() < LOOP_IMAGE_TOL
