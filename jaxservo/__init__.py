@@ -73,6 +73,7 @@ from jaxservo.ibvs import (
 from jaxservo.joint_control import PIGains, PIState, pi_torque
 from jaxservo.p3p import p3p_candidates
 from jaxservo.render import Renderer, RenderError, gl_backend
+from jaxservo.runtime import configure_jax
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
 from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
@@ -132,6 +133,7 @@ __all__ = [
     "camera_jacobian",
     "camera_to_mujoco",
     "condition_summary",
+    "configure_jax",
     "constant_gain",
     "denormalize",
     "depth_from_face",

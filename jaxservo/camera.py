@@ -97,14 +97,16 @@ def project(camera: Camera, p_c: Array, *, z_min: float = 1e-9) -> Array:
 
 
 def normalize(camera: Camera, uv: Array) -> Array:
-    """Pixels ``(..., 2)`` -> normalized image coordinates ``xy = (X, Y)``, ``(..., 2)``."""
+    """Pixels ``(..., 2)`` -> normalized image coordinates ``xy = (X, Y)``, ``(..., 2)``:
+    ``X = (u - cx) / fx``, ``Y = (v - cy) / fy`` (RECONSTRUCTION.md section 1)."""
     x = (uv[..., 0] - camera.cx) / camera.fx
     y = (uv[..., 1] - camera.cy) / camera.fy
     return jnp.stack([x, y], axis=-1)
 
 
 def denormalize(camera: Camera, xy: Array) -> Array:
-    """Normalized coordinates ``(..., 2)`` -> pixels ``(..., 2)``; inverse of :func:`normalize`."""
+    """Normalized coordinates ``(..., 2)`` -> pixels ``(..., 2)``: ``u = fx X + cx``,
+    ``v = fy Y + cy``; the inverse of :func:`normalize`."""
     u = camera.fx * xy[..., 0] + camera.cx
     v = camera.fy * xy[..., 1] + camera.cy
     return jnp.stack([u, v], axis=-1)
@@ -117,12 +119,15 @@ def ray(camera: Camera, uv: Array) -> Array:
 
 
 def quantize(uv: Array) -> Array:
-    """Round pixels to integers, with a straight-through (identity) gradient."""
+    """Round pixels ``(..., 2)`` to integers (the paper's measurement, RECONSTRUCTION.md
+    section 1: uniform error on [-0.5, 0.5] px, rms 0.29 px), with a
+    straight-through (identity) gradient."""
     return uv + jax.lax.stop_gradient(jnp.round(uv) - uv)
 
 
 def pixel_noise(key: Array, uv: Array, sigma: Array | float) -> Array:
-    """``uv`` plus i.i.d. Gaussian noise of standard deviation ``sigma`` px."""
+    """``uv`` ``(..., 2)`` [px] plus i.i.d. Gaussian noise of standard deviation ``sigma`` [px]
+    drawn from ``key``."""
     return uv + sigma * jax.random.normal(key, uv.shape, uv.dtype)
 
 

@@ -25,23 +25,11 @@ import os
 import sys
 from pathlib import Path
 
-#: Set before JAX initialises its CPU backend (DEVELOPERS.md: ~100x faster MJX batches).
-XLA_CPU_FLAGS = "--xla_cpu_use_fusion_emitters=false"
-
 
 def _setup_jax(dtype: str, host_devices: int | None = None) -> None:
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        flags = (flags + " " + XLA_CPU_FLAGS).strip()
-    if host_devices and "xla_force_host_platform_device_count" not in flags:
-        flags += f" --xla_force_host_platform_device_count={host_devices}"
-    os.environ["XLA_FLAGS"] = flags
-    import jax
+    from jaxservo.runtime import configure_jax
 
-    jax.config.update("jax_enable_x64", dtype == "float64")
-    cache = os.environ.get("JAXSERVO_JAX_CACHE", os.path.expanduser("~/.cache/jaxservo/jax"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    configure_jax(dtype, host_devices)
 
 
 def _out_dir(arg: str | None, name: str) -> Path:

@@ -140,7 +140,7 @@ class Gain(NamedTuple):
 
 
 def constant_gain(lam: Array | float) -> Gain:
-    """A constant gain ``lambda``."""
+    """A constant gain ``lambda`` [1/s] (``l0 = linf = lam``, no slope): the paper's P-type vision loop."""
     return Gain(lam, lam, 0.0)
 
 

@@ -2,7 +2,8 @@
 Monte Carlo study (success rate, depth error, settling times).
 
 Kept out of the numerical core: it takes numpy arrays (an :class:`ArmRollout`
-converted with ``np.asarray``) and writes files. Uses matplotlib's Agg backend.
+converted with ``np.asarray``) and writes files, with matplotlib's object-oriented
+API (no pyplot backend is switched: a notebook keeps its own).
 """
 
 from __future__ import annotations
@@ -14,19 +15,30 @@ import numpy as np
 VERTEX_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
 
+class _Figures:
+    """The two pyplot calls the figures use, on matplotlib's object-oriented API:
+    figures that no pyplot backend manages, so writing them changes nothing in
+    the caller's process (a notebook keeps its inline backend)."""
+
+    @staticmethod
+    def figure(**kw):
+        from matplotlib.figure import Figure
+
+        return Figure(**kw)
+
+    @staticmethod
+    def subplots(*args, figsize=None, **kw):
+        fig = _Figures.figure(figsize=figsize)
+        return fig, fig.subplots(*args, **kw)
+
+
 def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
+    return _Figures
 
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    _pyplot().close(fig)
+    fig.savefig(path, dpi=120)  # Agg, by the file's extension; no backend is switched
     return path
 
 

@@ -198,8 +198,13 @@ def rollout_batch(
 
 
 def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
-    """The arm, target and episode of ``cfg``; poses that cannot be reached or
-    from which the target is not in view raise :class:`ConfigError`."""
+    """The :class:`Scenario` of ``cfg``: the arm (built from the shipped MJCF unless
+    ``arm`` is given), the target's vertices (object frame [m]), the episode
+    (initial joint angles ``q0`` (nv,) [rad] from IK, the desired image
+    ``uv_star`` (4, 2) [px] taught at the desired pose, desired depths
+    ``z_star`` (4,) [m], gains, noise), the desired joint angles and camera pose
+    ``(R_w_c*, t_w_c*)`` in the world. Poses that cannot be reached or from which
+    the target is not in view raise :class:`ConfigError` naming the field."""
     if arm is None:
         arm = make_arm(load_mj_model(joint_limits=cfg.joint_limits, timestep=cfg.physics_dt))
     dtype = arm.q_min.dtype

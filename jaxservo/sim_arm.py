@@ -23,6 +23,7 @@ singularity are flagged; nothing stops the batch.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -42,9 +43,9 @@ from jaxservo.arm import (
 from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
 from jaxservo.depth import depth_from_face
 from jaxservo.geometry import Rectangle
-from jaxservo.ibvs import ControllerState, Gain, estimated_interaction, ibvs_controller
+from jaxservo.ibvs import ControllerState, Gain, estimated_interaction
 from jaxservo.joint_control import PIGains, PIState, pi_init, pi_torque
-from jaxservo.sim_camera import Target
+from jaxservo.sim_camera import Target, make_controller
 from jaxservo.transforms import transform_points
 
 Array = jax.Array
@@ -66,6 +67,8 @@ class ArmSettings(NamedTuple):
         (``jax.checkpoint`` of the frame body): memory per episode is the
         carried state per frame plus one frame's physics steps, for about one
         more forward pass of compute. No effect on the forward values.
+      controller: the vision law, as :class:`jaxservo.ServoSettings`'s
+        (``None``: :func:`jaxservo.ibvs_controller`).
     """
 
     camera_rate: float = 30.0
@@ -80,6 +83,7 @@ class ArmSettings(NamedTuple):
     w_singular: float = 5e-4
     settle_px: float = 1.0
     remat: bool = False
+    controller: Callable | None = None
 
     def steps_per_frame(self, dt: float) -> int:
         n = int(round(1.0 / (self.camera_rate * dt)))
@@ -188,14 +192,7 @@ def physics_step(arm: Arm, d: mjx.Data, qd_ref: Array, gains: PIGains, pi: PISta
 
 
 def _controller(episode: ArmEpisode, settings: ArmSettings):
-    return ibvs_controller(
-        episode.gain,
-        rcond=settings.rcond,
-        continuity_rate=settings.continuity_rate,
-        v_max=settings.v_max,
-        w_max=settings.w_max,
-        pinv_method=settings.pinv_method,
-    )
+    return make_controller(episode.gain, settings)
 
 
 def measure(arm: Arm, p_w: Array, episode: ArmEpisode, R_w_c: Array, t_w_c: Array, key: Array):

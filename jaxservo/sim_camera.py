@@ -10,6 +10,7 @@ under a depth rule and computes the twist.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
 from jaxservo.depth import depth_from_face
 from jaxservo.geometry import Cuboid, Rectangle
-from jaxservo.ibvs import Gain, estimated_interaction, ibvs_controller
+from jaxservo.ibvs import Controller, Gain, estimated_interaction, ibvs_controller
 from jaxservo.transforms import se3_exp, transform_points
 
 Array = jax.Array
@@ -115,6 +116,10 @@ class ServoSettings(NamedTuple):
       remat: rematerialise each step in reverse-mode differentiation
         (``jax.checkpoint`` of the step): memory per episode is the carried
         state per step, for about one more forward pass. No effect on the values.
+      controller: ``None`` (:func:`jaxservo.ibvs_controller` with the settings
+        above), or a function ``(gain, settings) -> Controller`` building another
+        control law from the episode's gain (see ``docs/extending.md``). It must
+        be hashable (a module-level function): it shapes the compiled program.
     """
 
     dt: float = 0.01
@@ -126,9 +131,28 @@ class ServoSettings(NamedTuple):
     pinv_method: str = "svd"
     depth_method: str = "paper"
     remat: bool = False
+    controller: Callable | None = None
 
 
 DEFAULT_SETTINGS = ServoSettings()
+
+
+def make_controller(gain: Gain, settings) -> Controller:
+    """The control law of ``settings`` (:class:`ServoSettings` or
+    :class:`jaxservo.ArmSettings`) for ``gain``: ``settings.controller(gain,
+    settings)``, or by default :func:`jaxservo.ibvs_controller` with the
+    settings' ``rcond``, ``continuity_rate``, ``v_max``, ``w_max`` and ``pinv_method``."""
+    if settings.controller is not None:
+        return settings.controller(gain, settings)
+    return ibvs_controller(
+        gain,
+        rcond=settings.rcond,
+        continuity_rate=settings.continuity_rate,
+        v_max=settings.v_max,
+        w_max=settings.w_max,
+        pinv_method=settings.pinv_method,
+    )
+
 
 #: ViSP-compatible settings, for comparing with ``vpSimulatorCamera`` + ``vpServo``
 #: (EYEINHAND_CAMERA, PSEUDO_INVERSE) iteration for iteration:
@@ -172,14 +196,7 @@ def rollout(
     valid, the desired depths are used.
     """
     dt, threshold = settings.dt, settings.threshold
-    ctrl = ibvs_controller(
-        episode.gain,
-        rcond=settings.rcond,
-        continuity_rate=settings.continuity_rate,
-        v_max=settings.v_max,
-        w_max=settings.w_max,
-        pinv_method=settings.pinv_method,
-    )
+    ctrl = make_controller(episode.gain, settings)
     if isinstance(target, Rectangle):
         target = Target.of_rectangle(target)
     p_o, face = target.p_o, target.face

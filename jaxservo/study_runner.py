@@ -341,5 +341,6 @@ def finish(
 
 
 def load_study(out: str | Path) -> StudyConfig:
-    """The resolved config saved in a study folder."""
+    """The resolved :class:`StudyConfig` saved in the study folder ``out``
+    (``out/config.yaml``), e.g. to merge or summarise it again."""
     return cfgmod.load(StudyConfig, Path(out) / "config.yaml")

@@ -364,5 +364,6 @@ def _format_summary(s: dict) -> str:
 
 
 def load_tune(out: str | Path) -> TuneConfig:
-    """The config of a tuning folder."""
+    """The resolved :class:`TuneConfig` saved in the tuning folder ``out``
+    (``out/config.yaml``)."""
     return cfgmod.load(TuneConfig, Path(out) / "config.yaml")

@@ -127,3 +127,31 @@ def test_against_opencv_small():
     np.testing.assert_allclose(a["median_error"], b["median_error"], rtol=1e-6)
     # The four-point refinement beats the three-point solution with rounding.
     assert rounded["jaxservo face refine"]["median_error"] < a["median_error"]
+
+
+def test_readme_and_docs_links_resolve():
+    """Every relative link of the README and docs/ names a file that exists."""
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" in target:
+                continue
+            assert (page.parent / target).exists(), f"{page.name}: {target}"
+    readme = (ROOT / "README.md").read_text()
+    for doc in ("conventions.md", "api.md", "scale.md", "extending.md"):
+        assert f"(docs/{doc})" in readme
+
+
+def test_api_reference_is_current():
+    """docs/api.md is what docs/build_api.py makes from today's docstrings, and
+    every public name has a docstring."""
+    import importlib.util
+    import inspect
+
+    for name in jaxservo.__all__:
+        obj = getattr(jaxservo, name)
+        if callable(obj):
+            assert len(inspect.getdoc(obj) or "") >= 20, name
+    spec = importlib.util.spec_from_file_location("build_api", ROOT / "docs" / "build_api.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--check"]) == 0, "run: python docs/build_api.py"

@@ -359,3 +359,21 @@ def test_continuity_term_in_the_rollout_starts_from_zero_under_noise():
     r = rollout(CAM, FACE, ep, jax.random.PRNGKey(3), steps=3, settings=settings)
     np.testing.assert_allclose(r.history.v[0], 0.0, atol=1e-12)  # ulps; 0.5 px noise would give ~1e-3
     assert float(jnp.max(jnp.abs(r.history.v[1]))) > 0
+
+
+def _twice_the_gain(gain, settings):
+    """A user-defined control law (docs/extending.md): the IBVS law at twice the gain."""
+    doubled = ibvs.Gain(2 * gain.l0, 2 * gain.linf, 2 * gain.l0_slope)
+    return ibvs.ibvs_controller(doubled, rcond=settings.rcond, v_max=settings.v_max, w_max=settings.w_max)
+
+
+def test_settings_controller_hook_replaces_the_law():
+    """ServoSettings.controller builds the law from the episode's gain: the IBVS law
+    at twice the gain runs exactly as the default law with the gain doubled."""
+    s = ServoSettings(dt=DT, threshold=1e-12)
+    one = lambda ep, settings: rollout(CAM, FACE, ep, jax.random.PRNGKey(0), steps=60, settings=settings)  # noqa: E731
+    custom = one(_episode("true", gain=0.4), s._replace(controller=_twice_the_gain))
+    doubled = one(_episode("true", gain=0.8), s)
+    plain = one(_episode("true", gain=0.4), s)
+    np.testing.assert_allclose(custom.history.t_w_c, doubled.history.t_w_c, rtol=0, atol=1e-14)
+    assert np.abs(np.asarray(custom.history.t_w_c - plain.history.t_w_c)).max() > 1e-4
