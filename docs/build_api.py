@@ -64,6 +64,7 @@ def _signature(name: str, obj) -> str:
     sig = re.sub(r"-> '([^']*)'", r"-> \1", sig)
     sig = re.sub(r"<function (\S+) at 0x[0-9a-f]+>", r"\1", sig)  # no addresses
     sig = re.sub(r" at 0x[0-9a-f]+", "", sig)
+    sig = re.sub(r"<module '([^']+)' from '[^']*'>", r"\1", sig)  # no install paths
     return f"{name}{sig}"
 
 
