@@ -352,12 +352,16 @@ def servo_from_images(
     d = mujoco.MjData(m)
     eye = arm.eye_site
 
-    def view(q, reference):
-        d.qpos[:] = q
+    def true_points():
+        """Kinematics of ``d`` (for the Jacobian too) and the vertices in the true camera frame (4, 3)."""
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         R_w_c, t_w_c = _c_camera_pose(m, d, eye)
-        p_c = (p_w - t_w_c) @ R_w_c
+        return (p_w - t_w_c) @ R_w_c
+
+    def view(q, reference):
+        d.qpos[:] = q
+        p_c = true_points()
         image = renderer.render(d.qpos)
         return image, detect_square(image, cfg.detector, reference=reference), p_c
 
@@ -388,10 +392,7 @@ def servo_from_images(
     t0 = time.perf_counter()
     timing = {"render": 0.0, "detect": 0.0, "control": 0.0, "physics": 0.0}
     for k in range(frames):
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        R_w_c, t_w_c = _c_camera_pose(m, d, eye)
-        p_c = (p_w - t_w_c) @ R_w_c
+        p_c = true_points()
         ta = time.perf_counter()
         image = renderer.render(d.qpos)
         tb = time.perf_counter()

@@ -221,19 +221,27 @@ def test_vision_depth_experiment(scene):
         assert ex["depth"]["detected"]["depth_error"]["rms"] < ex["depth"]["rounded"]["depth_error"]["rms"]
 
 
+def _short_scenario(**kw) -> RunConfig:
+    """The paper's arm scenario from nearer (5 cm back, 15 deg about the axis) at
+    lambda = 2: settles in about 2.5 s."""
+    base = dict(
+        initial_offset=(0.01, -0.01, -0.05),
+        initial_rotation_deg=(2.0, -2.0, 15.0),
+        gain=GainConfig(2.0, 2.0),
+        compare_rules=False,
+    )
+    return RunConfig(**{**base, **kw})
+
+
 def test_servo_from_images_matches_the_c_loop(scene, tmp_path):
     """A short episode with images in the loop follows the same episode on MuJoCo C
     fed exact projections (the detection error is a few hundredths of a pixel)."""
     from jaxservo import vision_runner
 
     m, arm, r = scene
-    sc_cfg = RunConfig(
+    sc_cfg = _short_scenario(
         duration=4.0,
-        initial_offset=(0.01, -0.01, -0.05),
-        initial_rotation_deg=(2.0, -2.0, 15.0),
-        gain=GainConfig(2.0, 2.0),
         rounding=False,
-        compare_rules=False,
         settle_px=2.0,  # near the goal, sub-pixel changes kick the ill-conditioned L_hat by ~1 px
     )
     cfg = VisionServoConfig(scenario=sc_cfg, supersample=1, compare_mjx=False, strip_frames=4)
@@ -309,13 +317,7 @@ def test_servo_counts_failed_detections_and_stops_the_arm(scene):
     from jaxservo.vision import servo_from_images
 
     m, arm, r = scene
-    sc_cfg = RunConfig(
-        duration=1.0,
-        initial_offset=(0.01, -0.01, -0.05),
-        initial_rotation_deg=(2.0, -2.0, 15.0),
-        gain=GainConfig(2.0, 2.0),
-        compare_rules=False,
-    )
+    sc_cfg = _short_scenario(duration=1.0)
     cfg = VisionServoConfig(scenario=sc_cfg, supersample=1, compare_mjx=False)
     s, h = servo_from_images(cfg, _Blinking(r, blank={10, 11, 12}))
     assert s["detection_failures"] == 3
