@@ -159,9 +159,15 @@ class RunConfig:
             settle_px=self.settle_px,
         )
 
-    def frames(self, arm: Arm) -> int:
-        n = self.settings().steps_per_frame(arm.dt)
-        return int(math.ceil(self.duration / (n * arm.dt)))
+    def frame_period(self, dt: float | None = None) -> float:
+        """The camera frame period [s]: whole physics steps of ``dt`` (default
+        ``physics_dt``, the arm's step) nearest ``1 / camera_rate``."""
+        dt = self.physics_dt if dt is None else dt
+        return self.settings().steps_per_frame(dt) * dt
+
+    def frames(self, arm: Arm | None = None) -> int:
+        """Camera frames in ``duration`` at the physics step of ``arm`` (default ``physics_dt``)."""
+        return int(math.ceil(self.duration / self.frame_period(None if arm is None else arm.dt)))
 
 
 class Scenario(NamedTuple):

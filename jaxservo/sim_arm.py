@@ -191,10 +191,6 @@ def physics_step(arm: Arm, d: mjx.Data, qd_ref: Array, gains: PIGains, pi: PISta
     return d, pi, tau, excess
 
 
-def _controller(episode: ArmEpisode, settings: ArmSettings):
-    return make_controller(episode.gain, settings)
-
-
 def measure(arm: Arm, p_w: Array, episode: ArmEpisode, R_w_c: Array, t_w_c: Array, key: Array):
     """Image of the target's world points ``p_w`` (4, 3) from the true camera pose.
     Returns ``(uv (4, 2), z_true (4,), visible ())``."""
@@ -232,7 +228,7 @@ def vision_init(episode: ArmEpisode, settings: ArmSettings, uv0: Array, z0: Arra
     """The vision state from the first frame's measurement (so that the
     continuity term starts the twist at zero)."""
     e, L_hat, _, _ = vision_law(episode, settings, uv0, z0)
-    return VisionState(_controller(episode, settings).init(L_hat, e), uv0, z0)
+    return VisionState(make_controller(episode.gain, settings).init(L_hat, e), uv0, z0)
 
 
 def vision_step(
@@ -252,7 +248,7 @@ def vision_step(
     uv_used = jnp.where(episode.latency, state.uv_held, uv)
     z_used = jnp.where(episode.latency, state.z_held, z_true)
     e, L_hat, z_est, valid = vision_law(episode, settings, uv_used, z_used)
-    v_c, ctrl = _controller(episode, settings).step(L_hat, e, state.ctrl, frame_dt)
+    v_c, ctrl = make_controller(episode.gain, settings).step(L_hat, e, state.ctrl, frame_dt)
     qd_ref, w = joint_velocity(J_c, v_c, w0=settings.w0, damping_max=settings.damping_max)
     return qd_ref, v_c, z_est, valid, w, VisionState(ctrl, uv, z_true)
 

@@ -11,7 +11,6 @@ with the detected and desired vertices), ``camera.mp4`` (every frame) and
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -67,8 +66,7 @@ def run_servo_job(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     io.write_yaml(out / "config.yaml", cfgmod.to_dict(cfg))
-    frame_dt = cfg.scenario.settings().steps_per_frame(cfg.scenario.physics_dt) * cfg.scenario.physics_dt
-    frames = math.ceil(cfg.scenario.duration / frame_dt)
+    frame_dt, frames = cfg.scenario.frame_period(), cfg.scenario.frames()
     picks = set(np.linspace(0, frames - 1, cfg.strip_frames).round().astype(int).tolist())
     tiles = []
     video = None
