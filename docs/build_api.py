@@ -30,6 +30,7 @@ SECTIONS = (
     ("jaxservo.scenario", "The paper's experiment (the main job)"),
     ("jaxservo.study", "Monte Carlo studies"),
     ("jaxservo.study_runner", "Running studies"),
+    ("jaxservo.stats", "Summary statistics"),
     ("jaxservo.tune", "Gain tuning"),
     ("jaxservo.tune_runner", "Running a tuning"),
     ("jaxservo.render", "Rendering"),

@@ -80,8 +80,15 @@ from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
 from jaxservo.sim_arm import rollout as rollout_arm
 from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, Target
 from jaxservo.sim_camera import rollout as rollout_camera
+from jaxservo.stats import (
+    condition_summary,
+    error_summary,
+    format_condition_summary,
+    interval_yerr,
+    wilson_interval,
+)
 from jaxservo.study import PoseSampling, StudyConfig, episode_metrics
-from jaxservo.study_runner import StudyError, condition_summary, load_study, run_study
+from jaxservo.study_runner import StudyError, load_study, run_study
 from jaxservo.transforms import se3_exp, so3_exp, so3_log, transform_points
 from jaxservo.tune import LossConfig, TuneConfig, episode_loss, loss_and_grad
 from jaxservo.tune_runner import TuneError, load_tune, run_tune
@@ -142,13 +149,16 @@ __all__ = [
     "episode_loss",
     "episode_metrics",
     "episodes_from",
+    "error_summary",
     "estimated_interaction",
     "face_points",
     "flea3",
+    "format_condition_summary",
     "gl_backend",
     "ibvs_controller",
     "in_view",
     "interaction_matrix",
+    "interval_yerr",
     "joint_velocity",
     "load_mj_model",
     "load_study",
@@ -190,4 +200,5 @@ __all__ = [
     "triplet_from_rays",
     "twist_mujoco_to_camera",
     "two_triplet_depths",
+    "wilson_interval",
 ]

@@ -30,6 +30,7 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
+from jaxservo._checks import check_shape
 from jaxservo._linalg import det_small, solve_small
 from jaxservo.camera import Camera, rotation_mujoco_to_camera
 from jaxservo.geometry import Cuboid, square
@@ -226,8 +227,11 @@ def camera_jacobian(arm: Arm, d: mjx.Data, R_f_c: Array, t_f_c: Array) -> Array:
     of a camera at hand-eye transform ``(R_f_c, t_f_c)``, in that camera's frame.
 
     Pass the controller's (possibly wrong) hand-eye estimate to model a
-    calibration error. Needs :func:`kinematics` of ``d``.
+    calibration error. Needs :func:`kinematics` of ``d``. ``R_f_c`` (3, 3),
+    ``t_f_c`` (3,) [m].
     """
+    check_shape("camera_jacobian", "R_f_c", R_f_c, (3, 3))
+    check_shape("camera_jacobian", "t_f_c", t_f_c, (3,))
     R_w_f, t_w_f = flange_pose(arm, d)
     p_w = t_w_f + R_w_f @ t_f_c
     with mjx_scope():
@@ -239,6 +243,7 @@ def camera_jacobian(arm: Arm, d: mjx.Data, R_f_c: Array, t_f_c: Array) -> Array:
 def manipulability(J: Array) -> Array:
     """Yoshikawa's measure ``sqrt(det(J J^T))`` of a (6, nv) Jacobian (``|det J|`` for
     nv = 6), by unrolled elimination (no batched LAPACK call under ``vmap``)."""
+    check_shape("manipulability", "J", J, (6, None))
     if J.shape[0] == J.shape[1]:
         return jnp.abs(det_small(J))
     return jnp.sqrt(jnp.maximum(det_small(J @ J.T), 0.0))
@@ -249,8 +254,10 @@ def joint_velocity(J: Array, v: Array, *, w0: float, damping_max: float) -> tupl
 
     The damping grows as Yoshikawa's manipulability ``w`` falls below ``w0``:
     ``lambda^2 = damping_max^2 (1 - w / w0)^2`` (Nakamura and Hanafusa), zero above.
-    Returns ``(qdot, w)``.
+    ``J`` (6, nv), ``v`` (6,). Returns ``(qdot (nv,), w ())``.
     """
+    check_shape("joint_velocity", "J", J, (6, None))
+    check_shape("joint_velocity", "v", v, (6,))
     w = manipulability(J)
     lam2 = jnp.where(w < w0, damping_max**2 * (1.0 - w / w0) ** 2, 0.0)
     A = J @ J.T + lam2 * jnp.eye(J.shape[0], dtype=J.dtype)
@@ -273,8 +280,12 @@ def solve_ik(
     Returns ``(q (nv,), ok, error)``: ``error`` is the final pose error's norm
     ([m] and [rad] together) and ``ok`` says it is below ``tol`` and ``q`` is
     within the joint ranges (default ``tol``: 1e-7 in float64, 1e-4 in float32).
-    Fixed iteration count: jit- and vmap-able.
+    Fixed iteration count: jit- and vmap-able. ``R_w_c`` (3, 3), ``t_w_c`` (3,)
+    [m], ``q_seed`` (nv,) [rad].
     """
+    check_shape("solve_ik", "R_w_c", R_w_c, (3, 3))
+    check_shape("solve_ik", "t_w_c", t_w_c, (3,))
+    check_shape("solve_ik", "q_seed", q_seed, (arm.nv,))
     if tol is None:
         tol = 1e-7 if q_seed.dtype == jnp.float64 else 1e-4
     d0 = make_data(arm)

@@ -20,6 +20,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from jaxservo._checks import check_positive_int, check_shape
+
 Array = jax.Array
 
 #: Rotation from a MuJoCo camera frame (-z forward, +y up) to the camera frame
@@ -34,6 +36,10 @@ class Camera:
     ``fx, fy, cx, cy`` (pixels) are traced leaves, so a batch of cameras can be
     ``vmap``-ed over and differentiated; ``width, height`` (pixels) are static.
     No skew and no distortion (RECONSTRUCTION.md section 1).
+
+    ``width`` and ``height`` must be positive ints (``ValueError`` otherwise).
+    The intrinsics are not checked here (they may be traced): the depth solvers
+    answer ``valid = False`` unless ``fx, fy > 0`` and all four are finite.
     """
 
     fx: Array | float
@@ -42,6 +48,12 @@ class Camera:
     cy: Array | float
     width: int = dataclasses.field(default=1280, metadata=dict(static=True))
     height: int = dataclasses.field(default=1024, metadata=dict(static=True))
+
+    def __post_init__(self):
+        # Only the static fields: pytree transformations rebuild cameras through
+        # this constructor with traced (or placeholder) leaves, but keep these.
+        check_positive_int("Camera", "width", self.width)
+        check_positive_int("Camera", "height", self.height)
 
     @property
     def K(self) -> Array:
@@ -89,6 +101,7 @@ def project(camera: Camera, p_c: Array, *, z_min: float = 1e-9) -> Array:
     ``u = fx x / z + cx``, ``v = fy y / z + cy``. Depths below ``z_min`` are
     clamped so the result stays finite; use :func:`in_view` to mask them.
     """
+    check_shape("project", "p_c", p_c, (..., 3))
     z = p_c[..., 2]
     z_safe = jnp.where(z > z_min, z, z_min)
     u = camera.fx * p_c[..., 0] / z_safe + camera.cx
@@ -99,6 +112,7 @@ def project(camera: Camera, p_c: Array, *, z_min: float = 1e-9) -> Array:
 def normalize(camera: Camera, uv: Array) -> Array:
     """Pixels ``(..., 2)`` -> normalized image coordinates ``xy = (X, Y)``, ``(..., 2)``:
     ``X = (u - cx) / fx``, ``Y = (v - cy) / fy`` (RECONSTRUCTION.md section 1)."""
+    check_shape("normalize", "uv", uv, (..., 2))
     x = (uv[..., 0] - camera.cx) / camera.fx
     y = (uv[..., 1] - camera.cy) / camera.fy
     return jnp.stack([x, y], axis=-1)
@@ -107,6 +121,7 @@ def normalize(camera: Camera, uv: Array) -> Array:
 def denormalize(camera: Camera, xy: Array) -> Array:
     """Normalized coordinates ``(..., 2)`` -> pixels ``(..., 2)``: ``u = fx X + cx``,
     ``v = fy Y + cy``; the inverse of :func:`normalize`."""
+    check_shape("denormalize", "xy", xy, (..., 2))
     u = camera.fx * xy[..., 0] + camera.cx
     v = camera.fy * xy[..., 1] + camera.cy
     return jnp.stack([u, v], axis=-1)
@@ -114,6 +129,7 @@ def denormalize(camera: Camera, xy: Array) -> Array:
 
 def ray(camera: Camera, uv: Array) -> Array:
     """Pixels ``(..., 2)`` -> rays ``m = (X, Y, 1)``, ``(..., 3)``, so that ``p_c = z m``."""
+    check_shape("ray", "uv", uv, (..., 2))
     xy = normalize(camera, uv)
     return jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], axis=-1)
 
@@ -122,18 +138,21 @@ def quantize(uv: Array) -> Array:
     """Round pixels ``(..., 2)`` to integers (the paper's measurement, RECONSTRUCTION.md
     section 1: uniform error on [-0.5, 0.5] px, rms 0.29 px), with a
     straight-through (identity) gradient."""
+    check_shape("quantize", "uv", uv, (..., 2))
     return uv + jax.lax.stop_gradient(jnp.round(uv) - uv)
 
 
 def pixel_noise(key: Array, uv: Array, sigma: Array | float) -> Array:
     """``uv`` ``(..., 2)`` [px] plus i.i.d. Gaussian noise of standard deviation ``sigma`` [px]
     drawn from ``key``."""
+    check_shape("pixel_noise", "uv", uv, (..., 2))
     return uv + sigma * jax.random.normal(key, uv.shape, uv.dtype)
 
 
 def in_view(camera: Camera, p_c: Array, *, z_min: float = 1e-3, margin: float = 0.0) -> Array:
     """Mask ``(...)``: the point is at least ``z_min`` m in front of the camera and
     projects inside the image, ``margin`` px away from its border."""
+    check_shape("in_view", "p_c", p_c, (..., 3))
     uv = project(camera, p_c)
     u, v = uv[..., 0], uv[..., 1]
     inside = (
@@ -151,6 +170,7 @@ def mujoco_to_camera(x_mj: Array) -> Array:
     Applies ``R_cv_mj = diag(1, -1, -1)``; works for points and for either half
     of a twist. The same function converts back (the rotation is an involution).
     """
+    check_shape("mujoco_to_camera", "x_mj", x_mj, (..., 3))
     return _scale_last(x_mj, (1.0, -1.0, -1.0))
 
 
@@ -159,11 +179,13 @@ camera_to_mujoco = mujoco_to_camera
 
 def twist_mujoco_to_camera(v_mj: Array) -> Array:
     """Twists ``(..., 6)`` = (linear, angular) from a MuJoCo camera frame to ours."""
+    check_shape("twist_mujoco_to_camera", "v_mj", v_mj, (..., 6))
     return _scale_last(v_mj, (1.0, -1.0, -1.0, 1.0, -1.0, -1.0))
 
 
 def rotation_mujoco_to_camera(R_w_mj: Array) -> Array:
     """Camera orientation ``R_w_mj`` (MuJoCo ``cam_xmat``, (..., 3, 3)) -> ``R_w_c``."""
+    check_shape("rotation_mujoco_to_camera", "R_w_mj", R_w_mj, (..., 3, 3))
     return _scale_last(R_w_mj, (1.0, -1.0, -1.0))
 
 

@@ -1,285 +1,447 @@
-"""The ``jaxservo`` command line.
+"""jaxservo: image-based visual servoing with depths from a known object model,
+simulated in JAX and MJX (a free camera and a 6-DOF eye-in-hand arm).
 
-  jaxservo run [--config FILE] [--out DIR]             the arm experiment (Figs. 5-9)
-  jaxservo depth-tables [--config FILE] [--out DIR]    Tables I-VIII of the paper
-  jaxservo compare-opencv [--config FILE] [--out DIR]  depth solvers vs OpenCV
-  jaxservo study [FILE] [--out DIR] [--host-devices N]   a Monte Carlo study (resumable)
-      [--coordinator HOST:PORT --num-processes P --process-id I]   over processes
-  jaxservo merge DIR                                   merge a study folder's chunks
-  jaxservo tune [FILE] [--out DIR]                     tune the gains through the rollout (optax)
-  jaxservo vision depth [--config FILE] [--out DIR]    Tables VII-VIII from rendered images
-  jaxservo vision servo [--config FILE] [--out DIR]    an arm episode with rendered images in the loop
+  jaxservo run            the paper's arm experiment (Figs. 5-9)
+  jaxservo depth-tables   the paper's depth Tables I-VIII
+  jaxservo compare-opencv the depth solvers against OpenCV's
+  jaxservo study          a Monte Carlo sensitivity study (resumable)
+  jaxservo merge DIR      merge and summarise a study folder's chunks
+  jaxservo tune           tune the gains through the rollout with optax (resumable)
+  jaxservo vision depth|servo   rendered images and OpenCV vertex detection in the loop
 
-Each command runs its built-in default configuration when no ``--config`` is
-given, prints its results, and writes them with the resolved ``config.yaml``
-into the output folder it prints: ``run`` writes ``summary.json``,
-``summary.txt``, ``trajectory.npz`` and the figures (PNG); the studies write
-``results.json`` and ``tables.txt``.
+Every job takes ``--config FILE`` (default: its built-in configuration),
+``--out DIR``, ``--force`` (write into a folder that holds other files) and
+``--check`` (validate the config and the folder, run nothing). A job prints
+its results and writes them, with the resolved ``config.yaml`` and ``job.json``
+(written last: ``complete`` once every output is there), into the folder it
+prints. Bad input exits with status 2 and one line naming the file and field;
+Ctrl-C exits with 130 and says what was kept.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
-import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
 
 
-def _setup_jax(dtype: str, host_devices: int | None = None) -> None:
-    from jaxservo.runtime import configure_jax
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
 
-    configure_jax(dtype, host_devices)
+    try:
+        return version("jaxservo")
+    except PackageNotFoundError:
+        return "unknown"
 
 
-def _out_dir(arg: str | None, name: str) -> Path:
-    if arg:
-        return Path(arg)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("results") / f"{name}-{stamp}"
+def _err(msg: str) -> None:
+    print(f"jaxservo: error: {msg}", file=sys.stderr, flush=True)
 
 
 def _progress(msg: str) -> None:
     print("  " + msg, file=sys.stderr, flush=True)
 
 
-def _load_config(args, cls):
-    from jaxservo import config as cfgmod
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    """One command: its config type, how to check and run it, where it writes.
+
+    ``run(cfg, out, args) -> dict`` returns ``text`` (printed), ``figures``
+    (file names) and ``files`` (the main result files, printed last)."""
+
+    name: str
+    config: Callable[[], type]
+    run: Callable[[Any, Path, argparse.Namespace], dict]
+    dtype: Callable[[Any], str] = lambda cfg: "float64"
+    preflight: Callable[[Any], None] = lambda cfg: None
+    resumable: bool = False
+    default_out: Callable[[Any], str] | None = None  # None: NAME-TIMESTAMP
+
+
+# --------------------------------------------------------------------------- preflight
+
+
+def _scenario_reachable(rc, prefix: str = "") -> None:
+    """Build the scenario once (inverse kinematics of both poses, the target in
+    view) so an unreachable pose is reported before anything is written."""
+    from jaxservo.config import ConfigError
+    from jaxservo.scenario import build_scenario
 
     try:
-        cfg = cfgmod.load(cls, args.config) if args.config else cls()
-        if not args.config and hasattr(cfg, "check"):
-            cfg.check()
-    except cfgmod.ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return None
-    return cfg
+        build_scenario(rc)
+    except ConfigError as e:
+        raise e.under(prefix) from None
 
 
-def _run_study(args, cls, run, fmt, name: str) -> int:
-    from jaxservo import config as cfgmod
-    from jaxservo import io
-
-    cfg = _load_config(args, cls)
-    if cfg is None:
-        return 2
-    _setup_jax(cfg.dtype)
-    out = _out_dir(args.out, name)
-    out.mkdir(parents=True, exist_ok=True)
-    io.write_yaml(out / "config.yaml", cfgmod.to_dict(cfg))
-    print(f"{name}: writing to {out}", flush=True)
-    res = run(cfg, _progress)
-    text = fmt(res)
-    print(text)
-    io.atomic_write_text(out / "tables.txt", text + "\n")
-    io.write_json(out / "results.json", {"config": cfgmod.to_dict(cfg), "results": res})
-    print(f"results: {out / 'results.json'}")
-    return 0
+# --------------------------------------------------------------------------- jobs
 
 
-def _run(args) -> int:
-    from jaxservo.scenario import RunConfig
+def _run_tables(run, fmt):
+    def go(cfg, out: Path, args) -> dict:
+        from jaxservo import config as cfgmod
+        from jaxservo import io
 
-    cfg = _load_config(args, RunConfig)
-    if cfg is None:
-        return 2
-    _setup_jax(cfg.dtype)
+        res = run(cfg, _progress)
+        text = fmt(res)
+        io.atomic_write_text(out / "tables.txt", text + "\n")
+        io.write_json(
+            out / "results.json", {"config": cfgmod.to_dict(cfg), "results": res, **io.provenance()}
+        )
+        return {"text": text, "figures": [], "files": {"results": out / "results.json"}}
+
+    return go
+
+
+def _depth_tables(cfg, out, args):
+    from jaxservo.paper import format_depth_tables, run_depth_tables
+
+    return _run_tables(run_depth_tables, format_depth_tables)(cfg, out, args)
+
+
+def _compare(cfg, out, args):
+    from jaxservo.compare import compare_with_opencv, format_comparison
+
+    return _run_tables(compare_with_opencv, format_comparison)(cfg, out, args)
+
+
+def _run_arm(cfg, out: Path, args) -> dict:
     import numpy as np
 
     from jaxservo import config as cfgmod
     from jaxservo import io, plots
     from jaxservo.scenario import format_summary, run_scenario
 
-    out = _out_dir(args.out, "run")
-    out.mkdir(parents=True, exist_ok=True)
-    io.write_yaml(out / "config.yaml", cfgmod.to_dict(cfg))
-    print(f"run: writing to {out}", flush=True)
-    try:
-        summary, main = run_scenario(cfg, _progress)
-    except cfgmod.ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    summary, main = run_scenario(cfg, _progress)
     text = format_summary(summary)
-    print(text)
     io.atomic_write_text(out / "summary.txt", text + "\n")
-    io.write_json(out / "summary.json", {"config": cfgmod.to_dict(cfg), "summary": summary})
     io.write_npz(out / "trajectory.npz", main.history._asdict())
     uv_star = np.asarray(summary["scenario"]["uv_star_px"])
-    for p in plots.arm_figures(main.history, uv_star, summary["scenario"]["image_size_px"], out):
-        print(f"figure: {p}")
-    print(f"summary: {out / 'summary.json'}")
-    return 0
+    figures = plots.arm_figures(main.history, uv_star, summary["scenario"]["image_size_px"], out)
+    # summary.json after the figures: a folder with it has every output.
+    io.write_json(
+        out / "summary.json", {"config": cfgmod.to_dict(cfg), "summary": summary, **io.provenance()}
+    )
+    return {
+        "text": text,
+        "figures": [p.name for p in figures],
+        "files": {"summary": out / "summary.json"},
+    }
 
 
-def _depth_tables(args) -> int:
-    from jaxservo.paper import DepthTablesConfig, format_depth_tables, run_depth_tables
-
-    return _run_study(args, DepthTablesConfig, run_depth_tables, format_depth_tables, "depth-tables")
-
-
-def _compare_opencv(args) -> int:
-    from jaxservo.compare import CompareConfig, compare_with_opencv, format_comparison
-
-    return _run_study(args, CompareConfig, compare_with_opencv, format_comparison, "compare-opencv")
-
-
-def _study(args) -> int:
-    from jaxservo import config as cfgmod
-    from jaxservo.study import StudyConfig
-
-    args.config = args.file
-    cfg = _load_config(args, StudyConfig)
-    if cfg is None:
-        return 2
-    host = args.host_devices if args.host_devices > 0 else (os.cpu_count() or 1)
-    _setup_jax(cfg.scenario.dtype, host)
+def _study(cfg, out: Path, args) -> dict:
     import jax
 
-    if args.coordinator:
-        if args.num_processes is None or args.process_id is None:
-            print("error: --coordinator needs --num-processes and --process-id", file=sys.stderr)
-            return 2
-        jax.distributed.initialize(
-            coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
-        )
-    from jaxservo.study_runner import StudyError, run_study
+    from jaxservo.study_runner import run_study
 
-    out = Path(args.out) if args.out else Path("results") / f"study-{cfg.name}"
     print(
         f"study {cfg.name}: {cfg.n_episodes} episodes ({len(cfg.conditions)} conditions x"
         f" {cfg.episodes_per_condition}) on the {cfg.backend} backend, {len(jax.local_devices())} device(s)"
-        f" x {jax.process_count()} process(es); writing to {out} (run again to resume)",
+        f" x {jax.process_count()} process(es)",
         flush=True,
     )
+    summary = run_study(cfg, out, progress=not args.no_progress)
+    if summary is None:  # not process 0
+        return {"text": "", "figures": [], "files": {}}
+    return {
+        "text": summary["text"],
+        "figures": summary["figures"],
+        "files": {"episodes": out / "episodes.parquet", "summary": out / "summary.csv"},
+    }
+
+
+def _tune(cfg, out: Path, args) -> dict:
+    from jaxservo.tune_runner import run_tune
+
+    print(
+        f"tune {cfg.name}: {cfg.optimizer.name} on {cfg.train_episodes} training scenarios"
+        f" ({cfg.backend} backend, {cfg.gradient}-mode gradients), {cfg.optimizer.steps} steps",
+        flush=True,
+    )
+    summary = run_tune(cfg, out, progress=not args.no_progress)
+    return {
+        "text": summary["text"],
+        "figures": summary["figures"],
+        "files": {"tuned scenario": out / "tuned.yaml", "summary": out / "summary.json"},
+    }
+
+
+def _vision(cfg, out: Path, args) -> dict:
+    from jaxservo import vision_runner
+
+    job = vision_runner.run_depth_job if args.job == "depth" else vision_runner.run_servo_job
+    res = job(cfg, out, _progress)
+    return {"text": res["text"], "figures": res["figures"], "files": {"results": out}}
+
+
+def _jobs() -> dict[str, _Job]:
+    from jaxservo.compare import CompareConfig
+    from jaxservo.paper import DepthTablesConfig
+    from jaxservo.scenario import RunConfig
+    from jaxservo.study import StudyConfig
+    from jaxservo.tune import TuneConfig
+    from jaxservo.vision import VisionDepthConfig, VisionServoConfig
+
+    return {
+        "run": _Job(
+            "run",
+            lambda: RunConfig,
+            _run_arm,
+            dtype=lambda c: c.dtype,
+            preflight=_scenario_reachable,
+        ),
+        "depth-tables": _Job(
+            "depth-tables", lambda: DepthTablesConfig, _depth_tables, dtype=lambda c: c.dtype
+        ),
+        "compare-opencv": _Job("compare-opencv", lambda: CompareConfig, _compare, dtype=lambda c: c.dtype),
+        "study": _Job(
+            "study",
+            lambda: StudyConfig,
+            _study,
+            dtype=lambda c: c.scenario.dtype,
+            preflight=lambda c: _scenario_reachable(c.scenario, "scenario."),
+            resumable=True,
+            default_out=lambda c: f"study-{c.name}",
+        ),
+        "tune": _Job(
+            "tune",
+            lambda: TuneConfig,
+            _tune,
+            dtype=lambda c: c.scenario.dtype,
+            preflight=lambda c: _scenario_reachable(c.scenario, "scenario."),
+            resumable=True,
+            default_out=lambda c: f"tune-{c.name}",
+        ),
+        "vision-depth": _Job("vision-depth", lambda: VisionDepthConfig, _vision),
+        "vision-servo": _Job(
+            "vision-servo",
+            lambda: VisionServoConfig,
+            _vision,
+            preflight=lambda c: _scenario_reachable(c.scenario, "scenario."),
+        ),
+    }
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def _config_path(args) -> str | None:
+    pos = getattr(args, "file", None)
+    if pos and args.config and pos != args.config:
+        raise _Usage(f"the config is given twice ({pos} and --config {args.config}); give it once")
+    return args.config or pos
+
+
+class _Usage(Exception):
+    """A bad combination of command-line arguments (exit 2)."""
+
+
+def _host_devices(args) -> int | None:
+    import os
+
+    n = getattr(args, "host_devices", None)
+    if n is None:
+        return None
+    return n if n > 0 else (os.cpu_count() or 1)
+
+
+def _distributed(args) -> int:
+    """Start ``jax.distributed`` if asked; this process's index."""
+    if not getattr(args, "coordinator", None):
+        return 0
+    if args.num_processes is None or args.process_id is None:
+        raise _Usage("--coordinator needs --num-processes and --process-id")
+    if not 0 <= args.process_id < args.num_processes:
+        raise _Usage(f"--process-id must be in [0, {args.num_processes - 1}], got {args.process_id}")
+    import jax
+
+    jax.distributed.initialize(
+        coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+    )
+    return jax.process_index()
+
+
+def _drive(job: _Job, args) -> int:
+    from jaxservo import config as cfgmod
+    from jaxservo import io
+    from jaxservo.runtime import configure_jax
+
+    path = _config_path(args)
+    cls = job.config()
+    source = path or f"the built-in {job.name} config"
     try:
-        summary = run_study(cfg, out, progress=not args.no_progress)
-    except (StudyError, cfgmod.ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if summary is not None:
-        print(summary["text"])
-        for f in summary["figures"]:
-            print(f"figure: {out / f}")
-        print(f"episodes: {out / 'episodes.parquet'}\nsummary: {out / 'summary.csv'}")
+        cfg = cfgmod.load(cls, path) if path else cls()
+        if not path:
+            cfg.check()
+    except cfgmod.ConfigError as e:
+        raise e if e.source else e.at(source) from None
+    out = (
+        Path(args.out)
+        if args.out
+        else Path("results")
+        / (job.default_out(cfg) if job.default_out else f"{job.name}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+    )
+    # The folder is checked before the (slower) scenario checks, and again when claimed.
+    io.check_folder(out, job.name, resumable=job.resumable, force=args.force)
+    configure_jax(job.dtype(cfg), _host_devices(args))
+    pid = _distributed(args)
+    try:
+        job.preflight(cfg)
+    except cfgmod.ConfigError as e:
+        raise e.at(source) from None
+    if args.check:
+        print(f"{source}: a valid {job.name} config; {out} can take its results")
+        return 0
+    print(f"{job.name}: writing to {out}" + (" (run again to resume)" if job.resumable else ""), flush=True)
+    args._out = out
+    if pid != 0:  # processes other than 0 write chunks only; process 0 owns the folder
+        job.run(cfg, out, args)
+        return 0
+    with io.job_folder(out, job.name, cfgmod.to_dict(cfg), resumable=job.resumable, force=args.force):
+        res = job.run(cfg, out, args)
+    if res["text"]:
+        print(res["text"])
+    for f in res["figures"]:
+        print(f"figure: {out / f}")
+    for what, p in res["files"].items():
+        print(f"{what}: {p}")
     return 0
 
 
 def _merge(args) -> int:
-    from jaxservo.study_runner import StudyError, finish, load_study
+    from jaxservo.runtime import configure_jax
+    from jaxservo.study_runner import finish, load_study
 
-    try:
-        cfg = load_study(args.dir)
-        _setup_jax(cfg.scenario.dtype)
-        summary = finish(cfg, args.dir)
-    except (StudyError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg = load_study(args.dir)
+    configure_jax(cfg.scenario.dtype)
+    summary = finish(cfg, args.dir)
     print(summary["text"])
     return 0
 
 
-def _tune(args) -> int:
-    from jaxservo import config as cfgmod
-    from jaxservo.tune import TuneConfig
+def _interrupted(args) -> None:
+    from jaxservo import io
 
-    args.config = args.file
-    cfg = _load_config(args, TuneConfig)
-    if cfg is None:
-        return 2
-    _setup_jax(cfg.scenario.dtype)
-    from jaxservo.tune_runner import TuneError, run_tune
+    out = getattr(args, "_out", None)
+    if out is None or not io.folder_was_kept(out):
+        print("jaxservo: interrupted; nothing was written", file=sys.stderr)
+    elif args.command in ("study", "tune"):
+        what = "the finished chunks" if args.command == "study" else "the finished steps"
+        print(
+            f"jaxservo: interrupted; {what} are kept in {out}: run the same command to resume",
+            file=sys.stderr,
+        )
+    else:
+        print(
+            f"jaxservo: interrupted; {out} is incomplete (its job.json says 'running'):"
+            " run the same command with --force to redo it",
+            file=sys.stderr,
+        )
 
-    out = Path(args.out) if args.out else Path("results") / f"tune-{cfg.name}"
-    print(
-        f"tune {cfg.name}: {cfg.optimizer.name} on {cfg.train_episodes} training scenarios"
-        f" ({cfg.backend} backend, {cfg.gradient}-mode gradients), {cfg.optimizer.steps} steps;"
-        f" writing to {out} (run again to resume)",
-        flush=True,
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors on one line (no usage block): exit 2."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _parser() -> argparse.ArgumentParser:
+    doc = __doc__.split("\n\n")
+    parser = _Parser(
+        prog="jaxservo",
+        description=doc[0].replace("\n", " "),
+        epilog=doc[-1].replace("``", "'"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    try:
-        summary = run_tune(cfg, out, progress=not args.no_progress)
-    except (TuneError, cfgmod.ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(summary["text"])
-    for f in summary["figures"]:
-        print(f"figure: {out / f}")
-    print(f"tuned scenario: {out / 'tuned.yaml'}\nsummary: {out / 'summary.json'}")
-    return 0
+    parser.add_argument("--version", action="version", version=f"jaxservo {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
+    def job_parser(name: str, help_: str, positional: bool = False, **kw) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_, description=help_, **kw)
+        if positional:
+            p.add_argument("file", nargs="?", metavar="FILE", help="the YAML config (same as --config)")
+        p.add_argument("--config", metavar="FILE", help="YAML config (default: the built-in one)")
+        p.add_argument("--out", metavar="DIR", help="output folder (default: under results/)")
+        p.add_argument(
+            "--force",
+            action="store_true",
+            help="write into a folder that holds other files or a finished result",
+        )
+        p.add_argument("--check", action="store_true", help="validate the config and --out, then stop")
+        return p
 
-def _vision(args) -> int:
-    from jaxservo import config as cfgmod
-    from jaxservo.render import RenderError
-    from jaxservo.vision import VisionDepthConfig, VisionServoConfig
-
-    cls = VisionDepthConfig if args.job == "depth" else VisionServoConfig
-    cfg = _load_config(args, cls)
-    if cfg is None:
-        return 2
-    _setup_jax("float64")
-    from jaxservo import vision_runner
-
-    out = _out_dir(args.out, f"vision-{args.job}")
-    print(f"vision {args.job}: writing to {out}", flush=True)
-    job = vision_runner.run_depth_job if args.job == "depth" else vision_runner.run_servo_job
-    try:
-        res = job(cfg, out, _progress)
-    except (RenderError, cfgmod.ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(res["text"])
-    for f in res["figures"]:
-        print(f"figure: {out / f}")
-    print(f"results: {out}")
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="jaxservo", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, fn, help_ in (
-        ("run", _run, "the paper's eye-in-hand arm experiment in MJX (Figs. 5-9)"),
-        ("depth-tables", _depth_tables, "reproduce the paper's depth Tables I-VIII"),
-        ("compare-opencv", _compare_opencv, "compare the depth solvers with OpenCV's"),
+    for name, help_ in (
+        ("run", "the paper's eye-in-hand arm experiment in MJX (Figs. 5-9)"),
+        ("depth-tables", "reproduce the paper's depth Tables I-VIII"),
+        ("compare-opencv", "compare the depth solvers with OpenCV's"),
     ):
-        p = sub.add_parser(name, help=help_)
-        p.add_argument("--config", help="YAML config (default: the built-in one)")
-        p.add_argument("--out", help="output folder (default: results/NAME-TIMESTAMP)")
-        p.set_defaults(fn=fn)
-    p = sub.add_parser("study", help="a Monte Carlo sensitivity study (resumes where it stopped)")
-    p.add_argument("file", nargs="?", help="YAML StudyConfig (default: the built-in one)")
-    p.add_argument("--out", help="study folder (default: results/study-NAME; the same folder resumes)")
+        job_parser(name, help_)
+    p = job_parser("study", "a Monte Carlo sensitivity study (run again to resume)", positional=True)
     p.add_argument(
         "--host-devices",
         type=int,
         default=0,
         help="CPU devices to shard the episodes over (default 0: one per core)",
     )
-    p.add_argument("--coordinator", help="jax.distributed coordinator HOST:PORT (multi-process runs)")
+    p.add_argument(
+        "--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator (multi-process runs)"
+    )
     p.add_argument("--num-processes", type=int, help="number of processes (with --coordinator)")
     p.add_argument("--process-id", type=int, help="this process's index (with --coordinator)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(fn=_study)
-    p = sub.add_parser("tune", help="tune the gains by gradient descent through the rollout (resumes)")
-    p.add_argument("file", nargs="?", help="YAML TuneConfig (default: the built-in one)")
-    p.add_argument("--out", help="output folder (default: results/tune-NAME; the same folder resumes)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(fn=_tune)
-    p = sub.add_parser("vision", help="rendered images and OpenCV vertex detection in the loop")
+    p.add_argument("--no-progress", action="store_true", help="no progress display")
+    p = job_parser(
+        "tune", "tune the gains by gradient descent through the rollout (run again to resume)", True
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress display")
+    p = job_parser("vision", "rendered images and OpenCV vertex detection in the loop")
     p.add_argument(
         "job",
         choices=("depth", "servo"),
         help="depth: Tables VII-VIII from images; servo: a closed-loop episode",
     )
-    p.add_argument("--config", help="YAML VisionDepthConfig or VisionServoConfig (default: the built-in one)")
-    p.add_argument("--out", help="output folder (default: results/vision-JOB-TIMESTAMP)")
-    p.set_defaults(fn=_vision)
     p = sub.add_parser("merge", help="merge and summarise a study folder's chunks")
-    p.add_argument("dir", help="the study folder")
-    p.set_defaults(fn=_merge)
-    args = parser.parse_args(argv)
-    return args.fn(args)
+    p.add_argument("dir", metavar="DIR", help="the study folder")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``jaxservo`` command: returns the exit status (0, 1 on a failure of the
+    job itself, 2 on bad input, 130 on Ctrl-C)."""
+    args = _parser().parse_args(argv)
+    from jaxservo import config as cfgmod
+    from jaxservo import io
+
+    try:
+        if args.command == "merge":
+            return _merge(args)
+        name = f"vision-{args.job}" if args.command == "vision" else args.command
+        return _drive(_jobs()[name], args)
+    except KeyboardInterrupt:
+        _interrupted(args)
+        return EXIT_INTERRUPTED
+    except (cfgmod.ConfigError, io.FolderError, _Usage) as e:
+        _err(str(e))
+        return EXIT_BAD_INPUT
+    except Exception as e:
+        from jaxservo.render import RenderError
+        from jaxservo.study_runner import FinishError, StudyError
+        from jaxservo.tune_runner import TuneError
+
+        if isinstance(e, StudyError | TuneError) and not isinstance(e, FinishError):
+            _err(str(e))
+            return EXIT_BAD_INPUT
+        if isinstance(e, RenderError | OSError | FinishError):
+            _err(f"{type(e).__name__}: {e}")
+            return 1
+        raise
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import numpy as np
 
 from jaxservo.baselines import opencv_face_from_p3p, opencv_ippe_square
 from jaxservo.camera import Camera, flea3, project
-from jaxservo.config import require
+from jaxservo.config import Seed, require
 from jaxservo.depth import depth_from_face, two_triplet_depths
 from jaxservo.geometry import square
 from jaxservo.sampling import sample_face_points
@@ -44,12 +44,12 @@ class CompareConfig:
     max_tilt_deg: float = 60.0
     side: float = 0.02
     wrong_root_threshold: float = 0.05
-    seed: int = 1
+    seed: Seed = 1
     dtype: Literal["float32", "float64"] = "float64"
 
     def check(self, prefix: str = "") -> None:
         p = prefix
-        require(self.poses > 0, p + "poses", "a positive integer", self.poses)
+        require(1 <= self.poses <= 10**6, p + "poses", "an integer in [1, 10**6]", self.poses)
         lo, hi = self.depth_range
         require(0 < lo <= hi, p + "depth_range", "0 < min <= max (metres)", list(self.depth_range))
         require(
@@ -109,7 +109,12 @@ def compare_with_opencv(cfg: CompareConfig, progress: Callable[[str], None] | No
     f_two = jax.jit(jax.vmap(lambda u: two_triplet_depths(cam, u, face)))
     f_face = jax.jit(jax.vmap(lambda u: depth_from_face(cam, u, face)))
     out = {}
+    say = progress or (lambda s: None)
     for mode in ("exact", "rounded"):
+        say(
+            f"{mode} pixels: jaxservo's solvers on {len(p_c)} poses"
+            + (" (compiling them first)" if mode == "exact" else "")
+        )
         uv = np.asarray(project(flea3(jnp.float64), jnp.asarray(p_c)))
         if mode == "rounded":
             uv = np.round(uv)
@@ -133,6 +138,7 @@ def compare_with_opencv(cfg: CompareConfig, progress: Callable[[str], None] | No
         rows["jaxservo face refine"] = _summary(
             np.asarray(ref.z, np.float64), np.asarray(ref.valid), z_true, cfg.wrong_root_threshold, s
         )
+        say(f"{mode} pixels: OpenCV's solvers, one call per pose")
         for flag in ("P3P", "AP3P"):
             t0 = time.perf_counter()
             res = [opencv_face_from_p3p(p_o, uv[i], K, flag) for i in range(len(uv))]
@@ -148,8 +154,7 @@ def compare_with_opencv(cfg: CompareConfig, progress: Callable[[str], None] | No
             np.stack([r[0] for r in res]), np.array([r[1] for r in res]), z_true, cfg.wrong_root_threshold, s
         )
         out[mode] = rows
-        if progress:
-            progress(f"{mode} pixels: {len(uv)} poses done")
+        say(f"{mode} pixels: {len(uv)} poses done")
     return {"poses": int(len(z_true)), "results": out}
 
 

@@ -11,6 +11,13 @@ finite numbers, with finite gradients. Depths are differentiable with respect
 to the pixels, the intrinsics and the distances by the implicit function
 theorem (:func:`implicit_root`, a ``jax.custom_jvp``), not by unrolling the
 iterations.
+
+Shapes are checked when a function is traced (a ``ValueError`` names the
+argument); values are checked in the traced program and give ``valid = False``:
+non-finite pixels or distances, intrinsics that are not finite or have
+``fx, fy <= 0``, pixels far outside the image (:data:`MAX_OUTSIDE`), and, for
+the four vertices of a face, pixels whose labels do not follow the model's
+(the quadrilateral 1 -> 2 -> 4 -> 3 is not convex).
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxservo._checks import check_shape
 from jaxservo._linalg import safe_norm, solve_small
 from jaxservo.camera import Camera, project, ray
 from jaxservo.geometry import FACE_PAIRS, TRIPLET_123, TRIPLET_124, Rectangle
@@ -38,6 +46,22 @@ NAIVE_ITERATIONS = 50
 FACE_ITERATIONS = 20
 #: Exact Newton steps on the least-squares gradient that finish the face refinement.
 NEWTON_POLISH = 2
+#: Default ``label_tol_px`` of :func:`depth_from_face` [px]: how far a vertex may
+#: bend its corner of the quadrilateral 1 -> 2 -> 4 -> 3 the wrong way (rounding
+#: and about 1 px of noise on a nearly edge-on face) before the labels are taken
+#: to disagree with the model.
+LABEL_TOL_PX = 3.0
+#: Pixels more than this many image sizes beyond the image's border (u below
+#: ``-0.5 - MAX_OUTSIDE * width`` or above ``width - 0.5 + MAX_OUTSIDE * width``,
+#: v likewise with ``height``) make a depth result invalid: they are garbage, or
+#: points near the camera's plane (``project`` clamps depths behind it to 1e-9 m,
+#: giving pixels of order 1e12). The margin is wide on purpose: the solvers also
+#: answer synthetic problems whose points no real image holds, such as the
+#: paper's Table I, whose first point lies 13.6 image widths right of the FLEA3's
+#: image (83 deg off the axis); 16 image sizes is 85 deg off the axis for the
+#: FLEA3. Vertices merely outside the image are the caller's to mask
+#: (``visible``, :func:`jaxservo.in_view`).
+MAX_OUTSIDE = 16.0
 
 
 class DepthResult(NamedTuple):
@@ -215,6 +239,9 @@ def newton_triplet(z0: Array, m: Array, d: Array, iterations: int):
     ``iterations_used`` counts steps that still moved the depths by more than a
     few ulps.
     """
+    check_shape("newton_triplet", "z0", z0, (3,))
+    check_shape("newton_triplet", "m", m, (3, 3))
+    check_shape("newton_triplet", "d", d, (3,))
     rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
     zs, conv, res, used = _newton_scalar([z0[0], z0[1], z0[2]], rows, [d[0], d[1], d[2]], iterations)
     return jnp.stack(zs), conv, res, used
@@ -238,12 +265,52 @@ def _sanitize_rays(m: Array, d: Array, visible: Array | None):
     return m, d, ok
 
 
+def _camera_ok(camera: Camera) -> Array:
+    """() bool: finite intrinsics with positive focal lengths."""
+    k = [jnp.asarray(t) for t in (camera.fx, camera.fy, camera.cx, camera.cy)]
+    ok = (k[0] > 0) & (k[1] > 0)
+    for t in k:
+        ok = ok & jnp.isfinite(t)
+    return ok
+
+
 def _rays_from_pixels(camera: Camera, uv: Array):
-    """Rays of ``uv`` (n, 2) with non-finite pixels replaced *before* normalizing, so
-    that no derivative (pixels or intrinsics) meets a NaN. Returns (m, uv, finite)."""
-    finite = jnp.all(jnp.isfinite(uv))
-    uv = jnp.where(jnp.isfinite(uv), uv, jnp.zeros_like(uv))
-    return ray(camera, uv), uv, finite
+    """Rays of ``uv`` (n, 2) with non-finite pixels, and pixels more than
+    :data:`MAX_OUTSIDE` image sizes beyond the border, replaced *before*
+    normalizing, so that no derivative (pixels or intrinsics) meets a NaN or an
+    overflow. Returns (m, uv, ok): ``ok`` () says no pixel was replaced and the
+    intrinsics are usable (:func:`_camera_ok`)."""
+    size = jnp.asarray([[camera.width, camera.height]], uv.dtype)
+    lo, hi = -0.5 - MAX_OUTSIDE * size, size - 0.5 + MAX_OUTSIDE * size
+    good = jnp.isfinite(uv) & (uv >= lo) & (uv <= hi)
+    uv = jnp.where(good, uv, jnp.zeros_like(uv))
+    return ray(camera, uv), uv, jnp.all(good) & _camera_ok(camera)
+
+
+def _convex_in_label_order(uv: Array, tol_px) -> Array:
+    """() bool: the pixels (4, 2) of vertices 1-4 go round a convex quadrilateral
+    in the cycle 1 -> 2 -> 4 -> 3, either way round, up to ``tol_px``.
+
+    The image of a rectangle in front of the camera is convex, with its
+    vertices in the cycle of the model's labels. Any other labelling of a
+    square's corners (e.g. the cyclic order 1, 2, 3, 4 round the square, which
+    swaps the model's 3 and 4) makes that cycle a self-intersecting bow tie.
+    Each vertex's signed distance [px] to the line through its two neighbours
+    in the cycle must have one sign, where it exceeds ``tol_px`` (rounded or
+    noisy pixels of a nearly edge-on face may bend a corner slightly the wrong
+    way). The orientation is not tested (a face seen from its back is valid).
+    """
+    uv = jax.lax.stop_gradient(uv)
+    c = [uv[0], uv[1], uv[3], uv[2]]
+    e = [c[(k + 1) % 4] - c[k] for k in range(4)]
+    tiny = jnp.finfo(uv.dtype).tiny
+    h = []
+    for k in range(4):
+        turn = e[k - 1][0] * e[k][1] - e[k - 1][1] * e[k][0]
+        chord = safe_norm(e[k - 1] + e[k], axis=-1)  # c[k + 1] - c[k - 1]
+        h.append(turn / jnp.maximum(chord, tiny))
+    h = jnp.stack(h)
+    return (jnp.min(h) >= -tol_px) | (jnp.max(h) <= tol_px)
 
 
 def _triplet_well_posed(m: Array, d: Array) -> Array:
@@ -356,6 +423,13 @@ def _finish(F, m, d, zs, good, res, used, score, input_ok):
     )
 
 
+def _check_triplet_args(where, d, z_prior, z0, visible):
+    check_shape(where, "d", d, (3,))
+    check_shape(where, "z_prior", z_prior, (3,))
+    check_shape(where, "z0", z0, (3,))
+    check_shape(where, "visible", visible, (3,))
+
+
 def triplet_from_rays(
     m: Array,
     d: Array,
@@ -367,6 +441,12 @@ def triplet_from_rays(
     visible: Array | None = None,
 ) -> DepthResult:
     """:func:`depth_from_triplet` on rays ``m`` (3, 3) instead of pixels."""
+    _check_triplet_args("triplet_from_rays", d, z_prior, z0, visible)
+    check_shape("triplet_from_rays", "m", m, (3, 3))
+    return _triplet_from_rays(m, d, z_prior, method, z0, iterations, visible)
+
+
+def _triplet_from_rays(m, d, z_prior, method, z0, iterations, visible) -> DepthResult:
     m, d, input_ok = _sanitize_rays(m, d, visible)
     input_ok = input_ok & _triplet_well_posed(m, d)
     m_s, d_s = jax.lax.stop_gradient(m), jax.lax.stop_gradient(d)
@@ -410,14 +490,19 @@ def depth_from_triplet(
 
     Returns:
       :class:`DepthResult` with ``candidates`` (4, 3) (or (1, 3)). ``valid``:
-      well-posed input and an exact root (residual within a few ulps) with all
-      depths positive was found.
+      well-posed input (finite pixels within :data:`MAX_OUTSIDE` image sizes of
+      the image, intrinsics finite with ``fx, fy > 0``, positive distances of a
+      proper triangle, non-collinear pixels) and an exact root (residual within
+      a few ulps) with all depths positive was found.
+
+    Raises:
+      ValueError: an argument has the wrong shape (at trace time).
     """
-    m, _, finite = _rays_from_pixels(camera, uv)
-    visible = finite if visible is None else finite & jnp.all(visible)
-    return triplet_from_rays(
-        m, d, z_prior=z_prior, method=method, z0=z0, iterations=iterations, visible=visible
-    )
+    _check_triplet_args("depth_from_triplet", d, z_prior, z0, visible)
+    check_shape("depth_from_triplet", "uv", uv, (3, 2))
+    m, _, pixels_ok = _rays_from_pixels(camera, uv)
+    visible = pixels_ok if visible is None else pixels_ok & jnp.all(visible)
+    return _triplet_from_rays(m, d, z_prior, method, z0, iterations, visible)
 
 
 # --------------------------------------------------------------------------
@@ -450,6 +535,9 @@ def refine_face(z0: Array, m: Array, d6: Array, iterations: int = FACE_ITERATION
     :data:`jaxservo.geometry.FACE_PAIRS`. Returns ``(z (4,), iterations_used ())``
     (accepted Levenberg-Marquardt steps that moved the depths).
     """
+    check_shape("refine_face", "z0", z0, (4,))
+    check_shape("refine_face", "m", m, (4, 3))
+    check_shape("refine_face", "d6", d6, (6,))
     pairs = np.asarray(FACE_PAIRS)
 
     def cost(z):
@@ -524,6 +612,13 @@ def _missing_vertex(camera, m4, uv4, z3s, triplet):
     return p_missing, _reprojection_error(camera, p_missing, jax.lax.stop_gradient(uv4[missing]))
 
 
+def _check_face_args(where, uv, face, visible):
+    check_shape(where, "uv", uv, (4, 2))
+    check_shape(where, "visible", visible, (4,))
+    check_shape(where, "face.a", face.a, ())
+    check_shape(where, "face.b", face.b, ())
+
+
 def _face_ok(face: Rectangle) -> Array:
     a, b = jnp.asarray(face.a), jnp.asarray(face.b)
     return jnp.isfinite(a) & jnp.isfinite(b) & (a > 0) & (b > 0)
@@ -569,14 +664,18 @@ def depth_from_face(
     iterations: int = FACE_ITERATIONS,
     max_residual: float = 0.05,
     visible: Array | None = None,
+    label_tol_px: float = LABEL_TOL_PX,
 ) -> DepthResult:
     """Depths of the four vertices of a rectangular face from their pixels.
 
     Args:
       camera: intrinsics.
       uv: (4, 2) pixels of vertices 1-4 in the paper's label order
-        (:mod:`jaxservo.geometry`).
-      face: the rectangle (sides ``a = d12``, ``b = d13``).
+        (:mod:`jaxservo.geometry`): 1 a corner, 2 and 3 its neighbours, 4
+        opposite 1. Going round the face the order is 1, 2, 4, 3; pixels listed
+        in the cyclic order 1, 2, 3, 4 (as ViSP lists a square's points) must be
+        relabelled (``uv[[0, 1, 3, 2]]``), or the result is invalid.
+      face: the rectangle (sides ``a = d12``, ``b = d13``), sides of shape ().
       method: ``"refine"`` (default): P3P candidates of triplets (1, 2, 3) and
         (1, 2, 4), each disambiguated by the reprojection of the face's
         remaining vertex (``P_4 = P_2 + P_3 - P_1``), combined as in the paper,
@@ -588,19 +687,38 @@ def depth_from_face(
       max_residual: for ``"refine"``, the largest distance error, as a fraction
         of the shortest side, that still counts as valid.
       visible: optional (4,) bool; any False makes the result invalid.
+      label_tol_px: tolerance [px] of the labelling check below: each vertex's
+        signed distance to the line through its neighbours in the cycle
+        1 -> 2 -> 4 -> 3 may have the minority sign up to this much.
 
     Returns:
       :class:`DepthResult`; ``candidates`` (8, 4) are the candidates of
       triplets (1, 2, 3) then (1, 2, 4), completed with the predicted remaining
-      vertex.
+      vertex. ``valid`` (either method) needs well-posed input: finite pixels
+      within :data:`MAX_OUTSIDE` image sizes of the image, intrinsics finite
+      with ``fx, fy > 0``, positive finite sides, ``visible`` all True, and
+      pixels that follow the model's labels: the quadrilateral 1 -> 2 -> 4 -> 3
+      is convex, up to ``label_tol_px``, as the image of a rectangle in front
+      of the camera is. Every labelling that breaks the cycle (for a square,
+      every labelling inconsistent with the model; for any rectangle, the
+      cyclic order 1, 2, 3, 4) fails this, except in nearly edge-on views
+      whose quadrilateral is a few pixels thin. Labellings that keep the cycle
+      but swap a rectangle's sides ``a`` and ``b`` pass it. ``"refine"`` then
+      needs a positive least-squares solution within ``max_residual``;
+      ``"paper"`` both triplets valid (:func:`two_triplet_depths`).
+
+    Raises:
+      ValueError: an argument has the wrong shape (at trace time), or ``method``
+        is unknown.
     """
+    _check_face_args("depth_from_face", uv, face, visible)
     if method == "paper":
-        return two_triplet_depths(camera, uv, face, visible=visible).result
+        return two_triplet_depths(camera, uv, face, visible=visible, label_tol_px=label_tol_px).result
     if method != "refine":
         raise ValueError(f"method must be 'refine' or 'paper', got {method!r}")
-    m4, uv, finite = _rays_from_pixels(camera, uv)
+    m4, uv, pixels_ok = _rays_from_pixels(camera, uv)
     m4, d6, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
-    input_ok = input_ok & finite & _face_ok(face)
+    input_ok = input_ok & pixels_ok & _face_ok(face) & _convex_in_label_order(uv, label_tol_px)
     m4_s, d6_s = jax.lax.stop_gradient(m4), jax.lax.stop_gradient(d6)
     seed, seed_ok, well_posed, cand = _face_seed(camera, m4_s, jax.lax.stop_gradient(uv), face)
     input_ok = input_ok & well_posed
@@ -634,6 +752,7 @@ def two_triplet_depths(
     method: str = "p3p",
     iterations: int | None = None,
     visible: Array | None = None,
+    label_tol_px: float = LABEL_TOL_PX,
 ) -> TwoTripletResult:
     """The paper's procedure of Tables VII-VIII on a rectangular face.
 
@@ -642,13 +761,19 @@ def two_triplet_depths(
     and disambiguated by the reprojection of the face's remaining vertex.
     Vertices 1 and 2, estimated twice, are averaged.
 
-    Args: ``uv`` (4, 2) pixels of vertices 1-4; ``face`` the rectangle.
-    ``valid`` requires both triplets valid. ``result.candidates`` (8, 3): four
-    slots of triplet (1, 2, 3), then four of triplet (1, 2, 4).
+    Args: ``uv`` (4, 2) pixels of vertices 1-4 in the paper's label order (see
+    :func:`depth_from_face`); ``face`` the rectangle; ``visible`` optional (4,)
+    bool; ``label_tol_px`` as in :func:`depth_from_face`. ``valid`` requires
+    the well-posed input of :func:`depth_from_face` (labels included) and both
+    triplets valid. ``result.candidates`` (8, 3): four slots of triplet
+    (1, 2, 3), then four of triplet (1, 2, 4).
+
+    Raises ``ValueError`` (at trace time) for an argument of the wrong shape.
     """
-    m4, uv, finite = _rays_from_pixels(camera, uv)
+    _check_face_args("two_triplet_depths", uv, face, visible)
+    m4, uv, pixels_ok = _rays_from_pixels(camera, uv)
     m4, _, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
-    input_ok = input_ok & finite & _face_ok(face)
+    input_ok = input_ok & pixels_ok & _face_ok(face) & _convex_in_label_order(uv, label_tol_px)
     results = []
     for triplet in (TRIPLET_123, TRIPLET_124):
         m3, d3, _ = _sanitize_rays(m4[np.asarray(triplet)], face.distances(triplet), None)

@@ -23,7 +23,10 @@ Pipeline (OpenCV, NumPy; no JAX):
    labelling is nearest.
 
 A failure is a :class:`Detection` with ``ok = False``, ``uv`` all NaN and a
-``reason``; nothing is made up.
+``reason``; nothing is made up. Two reasons are constants, to compare with:
+:data:`NO_CANDIDATE` (nothing like the square in the image) and
+:data:`PARTLY_OUTSIDE` (the square touches or crosses the image border: the
+target is leaving the view).
 """
 
 from __future__ import annotations
@@ -39,6 +42,18 @@ from jaxservo.config import require
 #: Cycle positions of the labels: going round the square, 1 -> 2 -> 4 -> 3.
 CYCLE_LABELS = (0, 1, 3, 2)
 
+#: :attr:`Detection.reason` when no candidate quadrilateral is found and no dark
+#: region touches the image border either.
+NO_CANDIDATE = "no dark convex quadrilateral of the minimum area away from the image border"
+#: :attr:`Detection.reason` when no candidate is found away from the border but a
+#: dark convex region of the minimum area touches it (within ``border_px``): the
+#: square is partly outside the image (or too close to its border to be
+#: measured), as when the target leaves the view.
+PARTLY_OUTSIDE = "the square is partly outside the image (a dark convex region touches the image border)"
+#: Smallest ratio of a region's area to its convex hull's for :data:`PARTLY_OUTSIDE`
+#: (a square cut by the image's rectangle is convex).
+_CUT_SOLIDITY = 0.9
+
 
 @dataclasses.dataclass(frozen=True)
 class DetectorConfig:
@@ -46,7 +61,8 @@ class DetectorConfig:
 
     Attributes:
       min_area_px: smallest square image area [px^2].
-      border_px: candidates closer than this to the image border are refused [px].
+      border_px: candidates closer than this to the image border are refused [px]
+        (the failure is then :data:`PARTLY_OUTSIDE`).
       min_contrast: smallest grey-level difference between inside and outside.
       band_px: half-length of the cross-edge profile [px] (capped at a fifth of the side).
       edge_margin: fraction of each side left out at either end (near the vertices).
@@ -135,27 +151,33 @@ def _signed_area(p: np.ndarray) -> float:
     return 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
 
 
-def _candidates(grey: np.ndarray, cfg: DetectorConfig) -> list[np.ndarray]:
+def _candidates(grey: np.ndarray, cfg: DetectorConfig) -> tuple[list[np.ndarray], bool]:
+    """Convex quadrilaterals away from the border (cycle order, (4, 2) each), and
+    whether a dark convex region of the minimum area touches the border (one
+    that touches all four sides, such as an all-dark image, does not count)."""
     h, w = grey.shape
     _, binary = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
     # outer boundaries only (level 0 of RETR_CCOMP): not the holes, such as the marker's
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-    out = []
+    out, cut = [], False
     for c, (_, _, _, parent) in zip(contours, hierarchy[0] if hierarchy is not None else [], strict=True):
         if parent != -1:
             continue
         area = cv2.contourArea(c)
         if area < cfg.min_area_px:
             continue
+        x, y = c[:, 0, 0], c[:, 0, 1]
+        b = cfg.border_px
+        sides = (x.min() < b, y.min() < b, x.max() > w - 1 - b, y.max() > h - 1 - b)
+        if any(sides):
+            hull = cv2.contourArea(cv2.convexHull(c))
+            cut = cut or (not all(sides) and area >= _CUT_SOLIDITY * hull)
+            continue
         poly = cv2.approxPolyDP(c, 0.03 * cv2.arcLength(c, True), True).reshape(-1, 2).astype(np.float64)
         if len(poly) != 4 or not cv2.isContourConvex(poly.astype(np.int32).reshape(-1, 1, 2)):
             continue
-        x, y = c[:, 0, 0], c[:, 0, 1]
-        b = cfg.border_px
-        if x.min() < b or y.min() < b or x.max() > w - 1 - b or y.max() > h - 1 - b:
-            continue
         out.append(poly)
-    return out
+    return out, cut
 
 
 def _sample(grey_f: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -283,12 +305,14 @@ def detect_square(
     ``reference`` (4, 2) [px]: labelled vertices to keep the labels of (the
     previous frame's) when the vertex-1 marker is absent or unclear. Exactly one
     candidate quadrilateral must be found; otherwise, or when the sub-pixel fit
-    fails, the result is not ``ok`` and says why.
+    fails, the result is not ``ok`` and says why: ``reason`` is
+    :data:`PARTLY_OUTSIDE` when no candidate lies away from the border but a
+    dark convex region touches it, :data:`NO_CANDIDATE` when there is neither.
     """
     grey = _grey(image)
-    cands = _candidates(grey, cfg)
+    cands, cut = _candidates(grey, cfg)
     if not cands:
-        return _fail("no dark convex quadrilateral of the minimum area away from the image border")
+        return _fail(PARTLY_OUTSIDE if cut else NO_CANDIDATE)
     grey_f = grey.astype(np.float32)
     found = []
     for poly in cands:

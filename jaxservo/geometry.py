@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxservo._checks import check_shape
+
 Array = jax.Array
 
 #: Zero-based indices of the paper's triplets of a rectangular face.
@@ -120,13 +122,25 @@ jax.tree_util.register_dataclass(Cuboid, data_fields=["a", "b", "c"], meta_field
 
 def triplet_distances(points: Array, triplet: tuple[int, int, int]) -> Array:
     """(3,) pairwise distances (d_ij, d_ik, d_jk) of ``points[(i, j, k)]``, (n, 3)."""
+    if len(tuple(triplet)) != 3:
+        raise ValueError(f"triplet_distances: triplet must be 3 vertex indices, got {triplet!r}")
     i, j, k = triplet
-    return pair_distances(points, ((i, j), (i, k), (j, k)))
+    return _pair_distances("triplet_distances", points, ((i, j), (i, k), (j, k)))
 
 
 def pair_distances(points: Array, pairs) -> Array:
-    """(len(pairs),) distances ``|p_i - p_j|`` of ``points`` (n, 3)."""
+    """(len(pairs),) distances ``|p_i - p_j|`` of ``points`` (n, 3); ``pairs`` a
+    sequence of (i, j) indices in ``[0, n)``."""
+    return _pair_distances("pair_distances", points, pairs)
+
+
+def _pair_distances(where: str, points: Array, pairs) -> Array:
+    n = check_shape(where, "points", points, (None, 3))[0]
     idx = np.asarray(pairs)
+    if idx.ndim != 2 or idx.shape[1] != 2 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"{where}: pairs must be (i, j) index pairs, got {pairs!r}")
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise ValueError(f"{where}: pair indices must be in [0, {n}) for {n} points, got {pairs!r}")
     diff = points[idx[:, 0]] - points[idx[:, 1]]
     sq = jnp.sum(diff * diff, axis=-1)
     pos = sq > 0

@@ -17,6 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxservo._checks import check_shape
 from jaxservo._linalg import solve_small, svd_small
 
 Array = jax.Array
@@ -34,6 +35,9 @@ def interaction_matrix(xy: Array, Z: Array) -> Array:
 
     Per point: ``[[-1/Z, 0, X/Z, XY, -(1 + X^2), Y], [0, -1/Z, Y/Z, 1 + Y^2, -XY, -X]]``.
     """
+    dims = {}
+    check_shape("interaction_matrix", "xy", xy, ("n", 2), dims)
+    check_shape("interaction_matrix", "Z", Z, ("n",), dims)
     x, y = xy[:, 0], xy[:, 1]
     iz = 1.0 / Z
     zero = jnp.zeros_like(x)
@@ -70,7 +74,16 @@ def estimated_interaction(
     - ``paper``: ``L(s, (Z* + Z_est) / 2)``, the paper's rule.
     - ``mean``: ViSP's ``(L(s, Z_est) + L(s*, Z*)) / 2``.
     - ``constant``: ``L(s, z_const)``.
+
+    Shapes: ``xy``, ``xy_star`` (n, 2); ``z_true``, ``z_est``, ``z_star`` (n,);
+    ``rule`` and ``z_const`` ().
     """
+    dims = {}
+    check_shape("estimated_interaction", "xy", xy, ("n", 2), dims)
+    check_shape("estimated_interaction", "xy_star", xy_star, ("n", 2), dims)
+    for name, z in (("z_true", z_true), ("z_est", z_est), ("z_star", z_star)):
+        check_shape("estimated_interaction", name, z, ("n",), dims)
+    check_shape("estimated_interaction", "rule", rule, ())
     L_current = interaction_matrix(xy, z_est)
     L_desired = interaction_matrix(xy_star, z_star)
     Ls = jnp.stack(
@@ -98,6 +111,9 @@ def pinv_apply(
     full column rank (true for three or more non-collinear points), drops no
     singular value, and returns 0 where ``L^T L`` is singular.
     """
+    dims = {}
+    check_shape("pinv_apply", "L", L, ("2n", 6), dims)
+    check_shape("pinv_apply", "e", e, ("2n",), dims)
     if method == "svd":
         return pinv(L, rcond=rcond, damping=damping) @ e
     if method != "normal":
@@ -115,6 +131,9 @@ def pinv(L: Array, *, rcond: float = 1e-6, damping: float = 0.0) -> Array:
     ``vpMatrix::pseudoInverse``). With ``damping > 0`` it is the damped least
     squares inverse ``V diag(s / (s^2 + damping^2)) U^T`` instead.
     """
+    rows = check_shape("pinv", "L", L, (None, 6))[0]
+    if rows < 6:
+        raise ValueError(f"pinv: L must have shape (2n, 6) with 2n >= 6, got {jnp.shape(L)}")
     U, s, V = svd_small(L)
     keep = s > rcond * jnp.max(s)
     if damping > 0:
@@ -148,6 +167,7 @@ def saturate(v: Array, *, v_max: float = 1.0, w_max: float = jnp.pi / 2) -> Arra
     """Scale the twist ``v`` (6,) uniformly so that no linear component exceeds
     ``v_max`` [m/s] and no angular one ``w_max`` [rad/s] (ViSP's
     ``vpRobot::saturateVelocities`` defaults: 1 m/s and 90 deg/s)."""
+    check_shape("saturate", "v", v, (6,))
     limits = jnp.asarray([v_max] * 3 + [w_max] * 3, v.dtype)
     ratio = jnp.max(jnp.abs(v) / limits)
     return v / jnp.maximum(ratio, 1.0)
@@ -186,6 +206,9 @@ def ibvs_controller(
     """
 
     def raw(L_hat, e):
+        dims = {}
+        check_shape("ibvs_controller", "L_hat", L_hat, ("2n", 6), dims)
+        check_shape("ibvs_controller", "e", e, ("2n",), dims)
         u = pinv_apply(L_hat, e, rcond=rcond, damping=damping, method=pinv_method)
         return u, gain(jnp.max(jnp.abs(u)))
 

@@ -18,6 +18,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from jaxservo._checks import check_shape
+
 
 class PIGains(NamedTuple):
     """Per-joint gains: ``kp`` [N m s/rad], ``ki`` [N m/rad], each (nv,)."""
@@ -37,11 +39,16 @@ def pi_init(nv: int, dtype=None, xp=jnp) -> PIState:
 
 
 def pi_torque(gains: PIGains, state: PIState, qd_ref, qd, bias, tau_max, dt, xp=jnp):
-    """One step of the PI law. All vectors (nv,). Returns ``(tau, state, excess)``.
+    """One step of the PI law. All vectors (nv,) (checked, with ``xp = jax.numpy``).
+    Returns ``(tau, state, excess)``.
 
     ``dt`` [s] is the physics step; ``excess`` (nv,) is the commanded torque beyond
     the limit, ``tau_raw - tau`` [N m] (nonzero where a joint saturates).
     """
+    if xp is jnp:  # at trace time; the NumPy path (the C loop, 1 kHz) is not slowed down
+        dims = {}
+        for name, x in (("qd_ref", qd_ref), ("qd", qd), ("bias", bias), ("state.integral", state.integral)):
+            check_shape("pi_torque", name, x, ("nv",), dims)
     e = qd_ref - qd
     integral = state.integral + e * dt
     tau_raw = bias + gains.kp * e + gains.ki * integral

@@ -30,6 +30,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxservo._checks import check_shape
+
 Array = jax.Array
 
 
@@ -161,6 +163,8 @@ def p3p_candidates(m: Array, d: Array) -> tuple[Array, Array]:
       (e.g. the nearest real point when rounding made a root pair complex), so
       polish and test the residual (:func:`jaxservo.depth.newton_triplet`).
     """
+    check_shape("p3p_candidates", "m", m, (3, 3))
+    check_shape("p3p_candidates", "d", d, (3,))
     rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
     cands, oks = p3p_candidates_scalar(rows, [d[0], d[1], d[2]])
     return jnp.stack([jnp.stack(zc) for zc in cands]), jnp.stack(oks)

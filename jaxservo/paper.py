@@ -19,10 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo.camera import Camera, in_view, project, quantize
-from jaxservo.config import require
+from jaxservo.config import Seed, require
 from jaxservo.depth import depth_from_face, depth_from_triplet, two_triplet_depths
 from jaxservo.geometry import Rectangle, triplet_distances
 from jaxservo.sampling import sample_face_points
+from jaxservo.stats import error_summary
 
 #: Tables I-III (= IV-VI): camera-frame points (x, y, z) [m].
 TABLE_POINTS = {
@@ -71,32 +72,34 @@ class DepthTablesConfig:
     rounding: bool = True
     noise_px: float = 0.0
     newton_start: float = 0.5
-    seed: int = 0
+    seed: Seed = 0
     dtype: Literal["float32", "float64"] = "float64"
     chunk: int = 4096
 
     def check(self, prefix: str = "") -> None:
         p = prefix
         require(self.focal_px > 0, p + "focal_px", "a positive focal length in pixels", self.focal_px)
-        require(
-            self.width > 0 and self.height > 0,
-            p + "width",
-            "a positive image size",
-            (self.width, self.height),
-        )
+        for name in ("width", "height"):
+            n = getattr(self, name)
+            require(1 <= n <= 100_000, p + name, "an image size in [1, 100000] px", n)
         require(self.side > 0, p + "side", "a positive side length in metres", self.side)
         require(
             len(self.depth_ranges) > 0, p + "depth_ranges", "at least one [min, max] range", self.depth_ranges
         )
         for i, (lo, hi) in enumerate(self.depth_ranges):
             require(0 < lo <= hi, f"{p}depth_ranges[{i}]", "0 < min <= max (metres)", [lo, hi])
-        require(self.poses_per_range > 0, p + "poses_per_range", "a positive integer", self.poses_per_range)
+        require(
+            1 <= self.poses_per_range <= 10**7,
+            p + "poses_per_range",
+            "an integer in [1, 10**7]",
+            self.poses_per_range,
+        )
         require(
             0 <= self.max_tilt_deg < 90, p + "max_tilt_deg", "an angle in [0, 90) degrees", self.max_tilt_deg
         )
         require(self.noise_px >= 0, p + "noise_px", "a non-negative pixel noise", self.noise_px)
         require(self.newton_start > 0, p + "newton_start", "a positive depth in metres", self.newton_start)
-        require(self.chunk > 0, p + "chunk", "a positive integer", self.chunk)
+        require(1 <= self.chunk <= 2**20, p + "chunk", "an integer in [1, 2**20]", self.chunk)
 
     def camera(self) -> Camera:
         dt = jnp.dtype(self.dtype)
@@ -148,20 +151,6 @@ def tables_one_to_six(cfg: DepthTablesConfig) -> dict:
             **rows,
         }
     return out
-
-
-def _stats(x: np.ndarray) -> dict:
-    x = np.abs(np.asarray(x, np.float64).ravel())
-    if x.size == 0:
-        return {"n": 0}
-    return {
-        "n": int(x.size),
-        "median": float(np.median(x)),
-        "rms": float(np.sqrt(np.mean(x * x))),
-        "p90": float(np.quantile(x, 0.9)),
-        "p99": float(np.quantile(x, 0.99)),
-        "max": float(np.max(x)),
-    }
 
 
 def _mc_solver(cfg: DepthTablesConfig):
@@ -228,12 +217,12 @@ def tables_seven_eight(cfg: DepthTablesConfig, progress: Callable[[str], None] |
                 "in_view": int(ok.sum()),
                 "paper_two_triplet": {
                     "valid_rate": float(two_ok.mean()),
-                    "depth_error": _stats(err_two),
+                    "depth_error": error_summary(err_two),
                 },
-                "refine": {"valid_rate": float(ref_ok.mean()), "depth_error": _stats(err_ref)},
+                "refine": {"valid_rate": float(ref_ok.mean()), "depth_error": error_summary(err_ref)},
                 "triplet_difference": {
-                    "vertex_1": _stats(rel[:, 0]),
-                    "vertex_2": _stats(rel[:, 1]),
+                    "vertex_1": error_summary(rel[:, 0]),
+                    "vertex_2": error_summary(rel[:, 1]),
                     "fraction_above_paper_max": float(np.mean(rel.max(axis=1) > 0.0122)),
                 },
                 "rounding_prediction_rms": pred,
@@ -244,6 +233,8 @@ def tables_seven_eight(cfg: DepthTablesConfig, progress: Callable[[str], None] |
 
 def run_depth_tables(cfg: DepthTablesConfig, progress: Callable[[str], None] | None = None) -> dict:
     """Tables I-VI and the Tables VII-VIII Monte Carlo."""
+    if progress:
+        progress("Tables I-VI: compiling the triplet solvers and solving")
     return {"tables_1_6": tables_one_to_six(cfg), "tables_7_8": tables_seven_eight(cfg, progress)}
 
 

@@ -12,28 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxservo.stats import interval_yerr, wilson_interval
+
 VERTEX_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
-
-
-class _Figures:
-    """The two pyplot calls the figures use, on matplotlib's object-oriented API:
-    figures that no pyplot backend manages, so writing them changes nothing in
-    the caller's process (a notebook keeps its inline backend)."""
-
-    @staticmethod
-    def figure(**kw):
-        from matplotlib.figure import Figure
-
-        return Figure(**kw)
-
-    @staticmethod
-    def subplots(*args, figsize=None, **kw):
-        fig = _Figures.figure(figsize=figsize)
-        return fig, fig.subplots(*args, **kw)
-
-
-def _pyplot():
-    return _Figures
 
 
 def _save(fig, path: Path) -> Path:
@@ -47,14 +28,16 @@ def arm_figures(history, uv_star: np.ndarray, image_size: tuple[int, int], out: 
 
     ``history`` is an :class:`jaxservo.sim_arm.ArmHistory` of numpy arrays.
     """
-    plt = _pyplot()
+    from matplotlib.figure import Figure
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     h = history
     t = h.t
     paths = []
 
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    fig = Figure(figsize=(6.4, 5.2))
+    ax = fig.subplots()
     for i in range(4):
         ax.plot(h.uv[:, i, 0], h.uv[:, i, 1], color=VERTEX_COLORS[i], lw=1.2, label=f"vertex {i + 1}")
         ax.plot(*h.uv[0, i], "o", color=VERTEX_COLORS[i], ms=5)
@@ -68,7 +51,7 @@ def arm_figures(history, uv_star: np.ndarray, image_size: tuple[int, int], out: 
     ax.legend(loc="best", fontsize=8)
     paths.append(_save(fig, out / "fig6_image_trajectories.png"))
 
-    fig = plt.figure(figsize=(6.4, 5.2))
+    fig = Figure(figsize=(6.4, 5.2))
     ax = fig.add_subplot(projection="3d")
     p = h.p_ee
     ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=1.5)
@@ -97,7 +80,8 @@ def arm_figures(history, uv_star: np.ndarray, image_size: tuple[int, int], out: 
             "Fig. 9: end-effector angular velocity",
         ),
     ):
-        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        fig = Figure(figsize=(6.4, 3.6))
+        ax = fig.subplots()
         for j, axis in enumerate("xyz"):
             ax.plot(t, h.v_ee[:, sl][:, j] * scale, label=axis)
         ax.set_xlabel("t [s]")
@@ -107,7 +91,8 @@ def arm_figures(history, uv_star: np.ndarray, image_size: tuple[int, int], out: 
         ax.legend(fontsize=8)
         paths.append(_save(fig, out / name))
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True)
+    fig = Figure(figsize=(6.4, 5.2))
+    a1, a2 = fig.subplots(2, 1, sharex=True)
     a1.semilogy(t, np.maximum(h.pixel_error, 1e-3))
     a1.set_ylabel("largest vertex error [px]")
     a1.grid(alpha=0.3)
@@ -122,51 +107,77 @@ def arm_figures(history, uv_star: np.ndarray, image_size: tuple[int, int], out: 
     return paths
 
 
+#: The files :func:`study_figures` writes, in order.
+STUDY_FIGURES = ("success_vs_noise.png", "depth_error.png", "settling_times.png")
+
+
 def _pooled_success(df, by: list[str]):
     """Success rate and 95 % Wilson interval of the valid starts, pooled over the
     factors not in ``by``."""
-    from jaxservo.study_runner import wilson_interval
-
-    ok = df[df["start_ok"]]
+    ok = df[df["start_ok"].astype(bool)]
     g = ok.groupby(by, sort=True)["converged"].agg(["sum", "count"]).reset_index()
-    lo, hi = wilson_interval(g["sum"].to_numpy(), g["count"].to_numpy())
-    g["rate"] = g["sum"] / g["count"]
+    k, n = g["sum"].to_numpy(np.float64), g["count"].to_numpy(np.float64)
+    lo, hi = wilson_interval(k, n)
+    g["rate"] = k / n
     g["lo"], g["hi"] = lo, hi
     return g
 
 
-def study_figures(df, summary, out: Path) -> list[Path]:
-    """The plots of a study from its episode table ``df`` (pandas): success rate
-    against noise (one curve per depth rule, one line style per rounding), first-image
-    depth error against depth (one curve per noise level) and the settling-time
-    distributions per depth rule. Returns the files written."""
-    plt = _pyplot()
-    out = Path(out)
-    paths = []
-    styles = {True: "-", False: "--"}
+def _note(ax, text: str) -> None:
+    """``text`` in the middle of the axes (an empty panel says why it is empty)."""
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=11, color="0.35")
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+
+def _legend_or_note(ax, empty: str, **kw) -> None:
+    """A legend if the axes hold labelled artists, else the note ``empty`` (a legend
+    of nothing would only warn)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+    else:
+        _note(ax, empty)
+
+
+def _pixels(rnd) -> str:
+    return "integer" if rnd else "real"
+
+
+def build_study_figures(df) -> dict:
+    """The figures of :func:`study_figures` as :class:`matplotlib.figure.Figure`
+    objects, by file name (:data:`STUDY_FIGURES`), unsaved. Panels with nothing to
+    plot say so in a text (e.g. "no converged episode") instead of a legend."""
+    from matplotlib.figure import Figure
+
+    figs = {}
+    styles = {True: "-", False: "--"}
+    valid = df[df["start_ok"].astype(bool)]
+
+    fig = Figure(figsize=(6.4, 4.2))
+    ax = fig.subplots()
     g = _pooled_success(df, ["depth_rule", "rounding", "noise_px"])
     for (rule, rnd), h in g.groupby(["depth_rule", "rounding"], sort=True):
-        yerr = np.vstack([h["rate"] - h["lo"], h["hi"] - h["rate"]])
         ax.errorbar(
             h["noise_px"],
             h["rate"],
-            yerr=yerr,
+            yerr=interval_yerr(h["rate"], h["lo"], h["hi"]),
             capsize=3,
             marker="o",
             ls=styles[bool(rnd)],
-            label=f"{rule}, {'integer' if rnd else 'real'} pixels",
+            label=f"{rule}, {_pixels(rnd)} pixels",
         )
     ax.set(xlabel="pixel noise sigma [px]", ylabel="success rate (95 % Wilson CI)", ylim=(-0.02, 1.02))
     ax.set_title("Convergence against pixel noise")
-    ax.legend(fontsize=7)
+    _legend_or_note(ax, "no valid start", fontsize=7)
+    if len(g) and g["sum"].sum() == 0:
+        _note(ax, "no episode converged")
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out / "success_vs_noise.png"))
+    figs[STUDY_FIGURES[0]] = fig
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
-    ok = df[df["start_ok"] & df["depth_error_first"].notna()]
-    z = ok["initial_depth_m"].to_numpy()
+    fig = Figure(figsize=(10, 4.2))
+    axes = fig.subplots(1, 2)
+    # Log axes: only positive finite errors can be drawn (an exact solve is 0).
+    positive = lambda c: np.isfinite(valid[c]) & (valid[c] > 0) & np.isfinite(valid["initial_depth_m"])  # noqa: E731
+    ok = valid[positive("depth_error_first")]
+    z = ok["initial_depth_m"].to_numpy(np.float64)
     edges = np.linspace(z.min(), z.max() + 1e-9, 9) if len(z) else np.linspace(0, 1, 9)
     for (noise, rnd), h in ok.groupby(["noise_px", "rounding"], sort=True):
         b = np.digitize(h["initial_depth_m"], edges) - 1
@@ -179,19 +190,20 @@ def study_figures(df, summary, out: Path) -> list[Path]:
             med,
             marker="o",
             ls=styles[bool(rnd)],
-            label=f"sigma {noise:g} px, {'integer' if rnd else 'real'}",
+            label=f"sigma {noise:g} px, {_pixels(rnd)}",
         )
     axes[0].set(xlabel="true depth of the first image [m]", ylabel="median |z_est - z| / z [%]", yscale="log")
     axes[0].set_title("Single-image depth error against depth")
-    axes[0].legend(fontsize=7)
+    _legend_or_note(axes[0], "no valid, non-zero first-image depth error", fontsize=7)
     axes[0].grid(alpha=0.3, which="both")
-    for (noise, rnd), h in ok.groupby(["noise_px", "rounding"], sort=True):
+    rms = valid[positive("depth_error_rms")]
+    for (noise, rnd), h in rms.groupby(["noise_px", "rounding"], sort=True):
         axes[1].scatter(
             h["initial_depth_m"],
             h["depth_error_rms"] * 100,
             s=4,
             alpha=0.4,
-            label=f"sigma {noise:g} px, {'integer' if rnd else 'real'}",
+            label=f"sigma {noise:g} px, {_pixels(rnd)}",
         )
     axes[1].set(
         xlabel="true depth of the first image [m]",
@@ -199,30 +211,43 @@ def study_figures(df, summary, out: Path) -> list[Path]:
         yscale="log",
     )
     axes[1].set_title("Depth error over each episode")
-    axes[1].legend(fontsize=7, markerscale=3)
+    _legend_or_note(axes[1], "no valid, non-zero depth error", fontsize=7, markerscale=3)
     axes[1].grid(alpha=0.3, which="both")
-    paths.append(_save(fig, out / "depth_error.png"))
+    figs[STUDY_FIGURES[1]] = fig
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    conv = df[df["converged"]]
-    t = conv["settling_time_s"].to_numpy()
-    bins = np.linspace(0, t.max() if t.size else 1.0, 31)
+    fig = Figure(figsize=(6.4, 4.2))
+    ax = fig.subplots()
+    conv = valid[valid["converged"].astype(bool) & np.isfinite(valid["settling_time_s"])]
+    t = conv["settling_time_s"].to_numpy(np.float64)
+    bins = np.linspace(0, t.max() if t.size and t.max() > 0 else 1.0, 31)
     for rule, h in conv.groupby("depth_rule", sort=True):
         ax.hist(h["settling_time_s"], bins=bins, histtype="step", lw=1.5, label=f"{rule} (n={len(h)})")
     ax.set(xlabel="settling time [s]", ylabel="converged episodes")
     ax.set_title("Settling-time distributions")
-    ax.legend(fontsize=7)
+    _legend_or_note(ax, "no converged episode", fontsize=7)
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out / "settling_times.png"))
-    return paths
+    figs[STUDY_FIGURES[2]] = fig
+    return figs
+
+
+def study_figures(df, summary, out: Path) -> list[Path]:
+    """The plots of a study from its episode table ``df`` (pandas): success rate
+    against noise (one curve per depth rule, one line style per rounding), first-image
+    depth error against depth (one curve per noise level) and the settling-time
+    distributions per depth rule (``summary`` is not used). Returns the files written
+    (:data:`STUDY_FIGURES`, in ``out``); see :func:`build_study_figures`."""
+    out = Path(out)
+    return [_save(fig, out / name) for name, fig in build_study_figures(df).items()]
 
 
 def tune_figures(losses, initial: float, grid_best: float | None, out: str | Path) -> list[Path]:
     """``loss_curve.png``: the training loss per optimizer step (the last point is
     the final update's theta), with the initial and the grid search's best loss."""
-    plt = _pyplot()
+    from matplotlib.figure import Figure
+
     out = Path(out)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.subplots()
     steps = np.arange(len(losses))
     ax.plot(steps, losses, "o-", ms=3, lw=1.2, label="gradient descent (training batch)")
     ax.axhline(initial, color="0.5", ls=":", lw=1, label=f"initial gains ({initial:.4g})")
@@ -230,7 +255,8 @@ def tune_figures(losses, initial: float, grid_best: float | None, out: str | Pat
         ax.axhline(grid_best, color="tab:red", ls="--", lw=1, label=f"grid search best ({grid_best:.4g})")
     ax.set_xlabel("optimizer step")
     ax.set_ylabel("mean episode loss [s]")
-    ax.set_yscale("log")
+    if np.any(np.asarray(losses, float) > 0):
+        ax.set_yscale("log")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Gain tuning through the rollout")
@@ -331,8 +357,10 @@ def vision_servo_figure(h: dict, mjx: dict, uv_star: np.ndarray, settle_px: floa
     """Pixel error against time (the image loop and the MJX runs ``mjx``, a dict
     label -> ArmHistory as NumPy arrays) and the image trajectories of the image
     loop and the first MJX run, in one PNG (``images_vs_mjx.png``)."""
-    plt = _pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4.2))
+    a, b = fig.subplots(1, 2)
     a.semilogy(h["t"], np.maximum(h["true_pixel_error"], 1e-3), label="images: true image")
     a.semilogy(
         h["t"],

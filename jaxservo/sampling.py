@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxservo._checks import check_positive_int, check_shape
 from jaxservo.camera import Camera, in_view, normalize
 from jaxservo.geometry import Rectangle
 from jaxservo.transforms import so3_exp, transform_points
@@ -48,7 +49,10 @@ def sample_face_pose(
 
 
 def face_points(face: Rectangle, R_c_o: Array, t_c_o: Array) -> Array:
-    """(4, 3) vertices of ``face`` in the camera frame [m], paper label order."""
+    """(4, 3) vertices of ``face`` in the camera frame [m], paper label order;
+    ``R_c_o`` (3, 3), ``t_c_o`` (3,) the face's pose."""
+    check_shape("face_points", "R_c_o", R_c_o, (3, 3))
+    check_shape("face_points", "t_c_o", t_c_o, (3,))
     return transform_points(R_c_o, t_c_o, face.vertices())
 
 
@@ -64,6 +68,7 @@ def sample_face_points(
 ) -> tuple[Array, Array]:
     """``n`` random poses (vmapped :func:`sample_face_pose`): camera-frame vertices
     (n, 4, 3) [m] and a mask (n,) that all four are in view."""
+    check_positive_int("sample_face_points", "n", n)
 
     def one(k):
         R, t = sample_face_pose(

@@ -24,7 +24,7 @@ import numpy as np
 
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
-from jaxservo.config import ConfigError, require
+from jaxservo.config import ConfigError, Note, Seed, require
 from jaxservo.ibvs import DEPTH_RULES, Gain, rule_index
 from jaxservo.joint_control import PIGains
 from jaxservo.sim_arm import ArmEpisode, ArmRollout, ArmSettings, rollout
@@ -107,7 +107,7 @@ class RunConfig:
     settle_px: float = 1.0
     joint_limits: bool = False
     compare_rules: bool = True
-    seed: int = 0
+    seed: Seed = 0
     dtype: Literal["float32", "float64"] = "float64"
 
     def check(self, prefix: str = "") -> None:
@@ -118,7 +118,7 @@ class RunConfig:
             "a depth in [0.05, 1] m",
             self.desired_depth,
         )
-        require(self.duration > 0, p + "duration", "a positive duration [s]", self.duration)
+        require(0 < self.duration <= 600, p + "duration", "a duration in (0, 600] s", self.duration)
         require(0 < self.physics_dt <= 0.01, p + "physics_dt", "a time step in (0, 0.01] s", self.physics_dt)
         require(
             0 < self.camera_rate <= 0.5 / self.physics_dt,
@@ -168,6 +168,12 @@ class RunConfig:
     def frames(self, arm: Arm | None = None) -> int:
         """Camera frames in ``duration`` at the physics step of ``arm`` (default ``physics_dt``)."""
         return int(math.ceil(self.duration / self.frame_period(None if arm is None else arm.dt)))
+
+
+#: The fields that define the desired and the initial camera pose (named
+#: together when the pose cannot be reached or the target is not in view).
+DESIRED_POSE_FIELDS = "desired_depth, desired_tilt_deg, desired_roll_deg"
+INITIAL_POSE_FIELDS = "initial_offset, initial_rotation_deg"
 
 
 class Scenario(NamedTuple):
@@ -229,29 +235,31 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
     q_star, ok, err = _solve_ik(arm, R_s, t_s, f(HOME_Q))
     if not bool(ok):
         raise ConfigError(
-            "desired_depth",
+            DESIRED_POSE_FIELDS,
             "a desired camera pose the arm reaches within its joint ranges",
-            f"IK error {float(err):.2g}",
+            Note(f"an unreachable pose (inverse-kinematics residual {float(err):.2g})"),
         )
     uv_star, z_star, visible = _image(arm.camera, p_w, R_s, t_s, cfg.rounding)
     if not visible:
         raise ConfigError(
-            "desired_tilt_deg", "a desired pose from which the target is in view", cfg.desired_tilt_deg
+            DESIRED_POSE_FIELDS,
+            "a desired pose from which the target's four vertices are in view",
+            (cfg.desired_depth, cfg.desired_tilt_deg, cfg.desired_roll_deg),
         )
     R_off = so3_exp(f(np.deg2rad(cfg.initial_rotation_deg)))
     R_0, t_0 = R_s @ R_off, t_s + R_s @ f(cfg.initial_offset)
     q0, ok, err = _solve_ik(arm, R_0, t_0, q_star)
     if not bool(ok):
         raise ConfigError(
-            "initial_offset",
+            INITIAL_POSE_FIELDS,
             "an initial camera pose the arm reaches within its joint ranges",
-            f"IK error {float(err):.2g}",
+            Note(f"an unreachable pose (inverse-kinematics residual {float(err):.2g})"),
         )
     if not _image(arm.camera, p_w, R_0, t_0, False)[2]:
         raise ConfigError(
-            "initial_offset",
+            INITIAL_POSE_FIELDS,
             "an initial pose from which the target's four vertices are in view",
-            cfg.initial_offset,
+            (cfg.initial_offset, cfg.initial_rotation_deg),
         )
     episode = ArmEpisode(
         q0=q0,

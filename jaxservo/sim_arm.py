@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
+from jaxservo._checks import check_face_points, check_positive_int, check_shape
 from jaxservo.arm import (
     Arm,
     camera_jacobian,
@@ -45,7 +46,7 @@ from jaxservo.depth import depth_from_face
 from jaxservo.geometry import Rectangle
 from jaxservo.ibvs import ControllerState, Gain, estimated_interaction
 from jaxservo.joint_control import PIGains, PIState, pi_init, pi_torque
-from jaxservo.sim_camera import Target, make_controller
+from jaxservo.sim_camera import Target, check_episode, make_controller
 from jaxservo.transforms import transform_points
 
 Array = jax.Array
@@ -274,7 +275,16 @@ def rollout(
     """Roll out one episode of ``frames`` camera frames from rest at ``episode.q0``.
 
     ``target`` holds the true vertices (object frame) of the servoed face.
+
+    Raises ``ValueError`` (when traced) for an episode field of the wrong shape
+    (``q0`` (nv,), poses (3, 3) and (3,), ``uv_star`` (4, 2), ``z_star`` (4,)),
+    a ``frames`` that is not a positive int, or a concrete target whose
+    vertices are not a rectangle in label order (:class:`jaxservo.Target`).
     """
+    check_positive_int("rollout_arm", "frames", frames)
+    check_episode("rollout_arm", episode)
+    check_shape("rollout_arm", "episode.q0", episode.q0, (arm.nv,))
+    check_face_points("rollout_arm", "target.p_o", target.p_o, target.face)
     n = settings.steps_per_frame(arm.dt)
     frame_dt = n * arm.dt
     p_w = transform_points(episode.R_w_o, episode.t_w_o, target.p_o)

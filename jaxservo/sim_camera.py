@@ -15,7 +15,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from jaxservo._checks import check_face_points, check_positive_int, check_shape
 from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
 from jaxservo.depth import depth_from_face
 from jaxservo.geometry import Cuboid, Rectangle
@@ -27,20 +29,50 @@ Array = jax.Array
 
 class Target(NamedTuple):
     """The servoed face of a known object: its four vertices in the object frame
-    (paper label order) and the rectangle they form (for the depth solver)."""
+    (paper label order) and the rectangle they form (for the depth solver).
+
+    ``p_o`` (4, 3) [m] lists vertices 1-4 in the paper's label order: 1 a
+    corner, 2 and 3 its neighbours, 4 opposite 1, so ``P4 = P2 + P3 - P1``
+    (docs/conventions.md); ``face`` has ``a = |P2 - P1|``, ``b = |P3 - P1|``.
+    Build it with :meth:`of_points`, :meth:`of_rectangle` or :meth:`of_cuboid`,
+    which check this (``ValueError`` otherwise, e.g. for vertices in a cyclic
+    order round the face, 3 and 4 swapped); the rollouts check it again when the
+    target is concrete (not traced). The plain constructor checks nothing (it
+    is also the pytree's, called with traced leaves).
+    """
 
     p_o: Array  # (4, 3) [m]
     face: Rectangle
 
     @staticmethod
+    def of_points(p_o: Array, face: Rectangle | None = None) -> Target:
+        """A target from its four object-frame vertices ``p_o`` (4, 3) [m] in the
+        paper's label order, and the rectangle they form (default: the one of
+        sides ``|P2 - P1|``, ``|P3 - P1|``). Raises ``ValueError`` if ``p_o`` is
+        not a rectangle in that order, or does not match ``face``
+        (concrete values only; traced ones are not inspected)."""
+        check_face_points("Target.of_points", "p_o", p_o, face)
+        if face is None:
+            p = jnp.asarray(p_o)
+            face = Rectangle(jnp.linalg.norm(p[1] - p[0]), jnp.linalg.norm(p[2] - p[0]))
+        return Target(p_o, face)
+
+    @staticmethod
     def of_rectangle(face: Rectangle) -> Target:
         """A planar target: the rectangle itself, centred in its object frame."""
-        return Target(face.vertices(), face)
+        p_o = face.vertices()
+        check_face_points("Target.of_rectangle", "face.vertices()", p_o, face)
+        return Target(p_o, face)
 
     @staticmethod
     def of_cuboid(cuboid: Cuboid, face: int) -> Target:
-        """Face ``face`` of a cuboid (vertices from :meth:`Cuboid.face_vertices`)."""
-        return Target(cuboid.face_vertices(face), cuboid.face(face))
+        """Face ``face`` (an int in [0, 6)) of a cuboid (vertices from
+        :meth:`Cuboid.face_vertices`)."""
+        if isinstance(face, bool) or not isinstance(face, int | np.integer) or not 0 <= face < 6:
+            raise ValueError(f"Target.of_cuboid: face must be an int in [0, 6), got {face!r}")
+        p_o, rect = cuboid.face_vertices(face), cuboid.face(face)
+        check_face_points("Target.of_cuboid", "cuboid.face_vertices(face)", p_o, rect)
+        return Target(p_o, rect)
 
 
 class Episode(NamedTuple):
@@ -171,6 +203,19 @@ def make_controller(gain: Gain, settings) -> Controller:
 VISP = ServoSettings(dt=0.04, threshold=1e-10, rcond=1e-6, v_max=1.0, w_max=float(jnp.pi / 2))
 
 
+def check_episode(where: str, episode) -> None:
+    """Trace-time shape checks of an :class:`Episode` (or
+    :class:`jaxservo.ArmEpisode`): poses (3, 3) and (3,), ``uv_star`` (4, 2),
+    ``z_star`` (4,), ``rule`` (); the optional fields where given."""
+    for name in ("R_w_c", "R_w_o", "R_c_m", "R_f_c_model"):
+        check_shape(where, f"episode.{name}", getattr(episode, name, None), (3, 3))
+    for name in ("t_w_c", "t_w_o", "t_c_m", "t_f_c_model"):
+        check_shape(where, f"episode.{name}", getattr(episode, name, None), (3,))
+    check_shape(where, "episode.uv_star", episode.uv_star, (4, 2))
+    check_shape(where, "episode.z_star", episode.z_star, (4,))
+    check_shape(where, "episode.rule", episode.rule, ())
+
+
 class Rollout(NamedTuple):
     history: History
     converged: Array  # () bool
@@ -194,11 +239,19 @@ def rollout(
     Stops (freezes the pose, zeroes the twist) from the first step whose squared
     feature error is below ``settings.threshold``. Where the depth solver is not
     valid, the desired depths are used.
+
+    Raises ``ValueError`` (when traced) for an episode field of the wrong shape
+    (:func:`check_episode`), a ``steps`` that is not a positive int, or a
+    concrete target whose vertices are not a rectangle in label order
+    (:class:`Target`).
     """
+    check_positive_int("rollout_camera", "steps", steps)
+    check_episode("rollout_camera", episode)
     dt, threshold = settings.dt, settings.threshold
     ctrl = make_controller(episode.gain, settings)
     if isinstance(target, Rectangle):
         target = Target.of_rectangle(target)
+    check_face_points("rollout_camera", "target.p_o", target.p_o, target.face)
     p_o, face = target.p_o, target.face
     cam_m = camera if episode.camera_model is None else episode.camera_model
     face_m = face if episode.face_model is None else episode.face_model

@@ -31,7 +31,7 @@ import numpy as np
 
 from jaxservo.arm import solve_ik
 from jaxservo.camera import in_view, project
-from jaxservo.config import require
+from jaxservo.config import Label, Seed, require
 from jaxservo.geometry import Rectangle
 from jaxservo.ibvs import DEPTH_RULES, Gain
 from jaxservo.scenario import GainConfig, RunConfig, Scenario
@@ -101,7 +101,7 @@ class StudyConfig:
       seed: PRNG seed of poses, hand-eye directions and pixel noise.
     """
 
-    name: str = "study"
+    name: Label = "study"
     backend: Literal["camera", "arm"] = "camera"
     scenario: RunConfig = RunConfig(compare_rules=False)
     episodes_per_condition: int = 64
@@ -116,7 +116,7 @@ class StudyConfig:
     hand_eye_mm: tuple[float, ...] = (0.0,)
     hand_eye_deg: tuple[float, ...] = (0.0,)
     chunk_size: int = 256
-    seed: int = 0
+    seed: Seed = 0
 
     def check(self, prefix: str = "") -> None:
         p = prefix
@@ -129,9 +129,9 @@ class StudyConfig:
                 getattr(self.scenario, f),
             )
         require(
-            self.episodes_per_condition >= 1,
+            1 <= self.episodes_per_condition <= 10**7,
             p + "episodes_per_condition",
-            "an integer >= 1",
+            "an integer in [1, 10**7]",
             self.episodes_per_condition,
         )
         require(1 <= self.chunk_size <= 65536, p + "chunk_size", "an integer in [1, 65536]", self.chunk_size)

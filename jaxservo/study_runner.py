@@ -34,8 +34,14 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from jaxservo import config as cfgmod
-from jaxservo.io import _atomic, atomic_write_text, claim_folder, write_json
+from jaxservo import io
+from jaxservo.io import atomic_open, atomic_write_text, write_json
 from jaxservo.scenario import build_scenario
+from jaxservo.stats import (  # wilson_interval: re-exported for callers
+    condition_summary,
+    format_condition_summary,
+    wilson_interval,  # noqa: F401
+)
 from jaxservo.study import (
     CONDITION_COLUMNS,
     EPISODE_DOCS,
@@ -48,6 +54,10 @@ from jaxservo.study import (
 
 class StudyError(RuntimeError):
     """A study folder cannot be used as asked (another study's, or incomplete)."""
+
+
+class FinishError(StudyError):
+    """The finishing step failed after the table was written (see :func:`finish`)."""
 
 
 def chunk_path(out: Path, k: int) -> Path:
@@ -71,7 +81,10 @@ def _compiled(cfg: StudyConfig):
 
 def setup(cfg: StudyConfig):
     """The study's base scenario and condition arrays (host-side, once)."""
-    sc = build_scenario(cfg.scenario)
+    try:
+        sc = build_scenario(cfg.scenario)
+    except cfgmod.ConfigError as e:
+        raise e.under("scenario.") from None
     return jax.device_get((sc, condition_arrays(cfg, sc.arm.q_min.dtype)))
 
 
@@ -128,15 +141,30 @@ def _table(cfg: StudyConfig, idx: np.ndarray, metrics: dict):
 def _write_parquet(path: Path, table) -> None:
     import pyarrow.parquet as pq
 
-    with _atomic(path, "wb") as f:
+    with atomic_open(path, "wb") as f:
         pq.write_table(table, f)
 
 
-def _check_folder(cfg: StudyConfig, out: Path) -> None:
-    if not claim_folder(out, cfgmod.to_dict(cfg)):
+def _check_folder(cfg: StudyConfig, out: Path, *, claim: bool) -> None:
+    """Check (``claim=False``: writing nothing) or claim ``out`` for ``cfg``: a new
+    or empty folder, or this study's own (then a leftover ``*.tmp`` of a killed
+    run is removed)."""
+    try:
+        io.check_folder(out, "study", resumable=True)
+    except io.FolderError as e:
+        raise StudyError(str(e).removeprefix("--out ")) from None
+    saved = out / "config.yaml"
+    same = (
+        io.claim_folder(out, cfgmod.to_dict(cfg), job="study")
+        if claim
+        else io.same_config(saved, cfgmod.to_dict(cfg))
+    )
+    if not same:
         raise StudyError(
             f"{out} holds the results of another study (its config.yaml differs); use another folder"
         )
+    if claim:
+        io.remove_partial_files(out)
 
 
 def run_study(
@@ -153,12 +181,10 @@ def run_study(
     Returns the summary (see :func:`finish`), or None on processes other than 0.
     ``on_chunk(k)`` is called after chunk ``k`` is written.
     """
-    from tqdm import tqdm
-
     out = Path(out)
     nproc, pid = jax.process_count(), jax.process_index()
     if pid == 0:
-        _check_folder(cfg, out)
+        _check_folder(cfg, out, claim=False)
     devices = tuple(jax.local_devices() if devices is None else devices)
     mine = [k for k in range(n_chunks(cfg)) if k % nproc == pid]
     todo = [k for k in mine if not chunk_path(out, k).exists()]
@@ -166,14 +192,20 @@ def run_study(
     size = lambda k: min(S, N - k * S)
     t0 = time.perf_counter()
     sc, conds = setup(cfg) if todo else (None, None)  # a finished study only re-merges
-    bar = tqdm(
-        total=sum(size(k) for k in mine),
-        initial=sum(size(k) for k in mine if k not in todo),
+    if pid == 0:
+        _check_folder(cfg, out, claim=True)
+    bar = io.progress_bar(
+        sum(size(k) for k in mine),
+        f"{cfg.name} [{cfg.backend}]" + (f" process {pid}/{nproc}" if nproc > 1 else ""),
         unit="ep",
-        desc=f"{cfg.name} [{cfg.backend}]" + (f" process {pid}/{nproc}" if nproc > 1 else ""),
-        disable=not progress,
-        smoothing=0.1,
+        initial=sum(size(k) for k in mine if k not in todo),
+        enabled=progress,
     )
+    if todo and progress:
+        io.announce(
+            f"compiling the episode program ({cfg.chunk_size} episodes per chunk); the first"
+            f" {min(len(devices), len(todo))} chunk(s) wait for it"
+        )
     ran = 0
     t_first = None
     with bar:
@@ -241,70 +273,17 @@ def merge(cfg: StudyConfig, out: str | Path):
     return table
 
 
-def wilson_interval(k: np.ndarray, n: np.ndarray, z: float = 1.959963984540054):
-    """Wilson score interval (95 % by default) of a binomial proportion k / n."""
-    k, n = np.asarray(k, float), np.asarray(n, float)
-    safe = np.maximum(n, 1.0)
-    p = k / safe
-    den = 1 + z * z / safe
-    centre = (p + z * z / (2 * safe)) / den
-    half = z * np.sqrt(p * (1 - p) / safe + z * z / (4 * safe * safe)) / den
-    lo, hi = np.where(n > 0, centre - half, np.nan), np.where(n > 0, centre + half, np.nan)
-    return lo, hi
-
-
-def condition_summary(df):
-    """One row per condition (pandas): episodes, valid starts, success rate with its
-    95 % Wilson interval, median and 90th-percentile settling time of the converged
-    episodes, and medians of the final pixel error and depth errors."""
-    import pandas as pd
-
-    rows = []
-    for c, g in df.groupby("condition", sort=True):
-        ok = g[g["start_ok"]]
-        conv = ok[ok["converged"]]
-        n, k = len(ok), int(ok["converged"].sum())
-        lo, hi = wilson_interval(k, n)
-        t = conv["settling_time_s"].to_numpy()
-        row = {name: g[name].iloc[0] for name in CONDITION_COLUMNS}
-        row.update(
-            condition=int(c),
-            episodes=len(g),
-            valid_starts=n,
-            converged=k,
-            success_rate=k / n if n else np.nan,
-            success_lo=float(lo),
-            success_hi=float(hi),
-            settling_median_s=float(np.median(t)) if t.size else np.nan,
-            settling_p90_s=float(np.percentile(t, 90)) if t.size else np.nan,
-            final_error_median_px=float(ok["final_pixel_error_px"].median()) if n else np.nan,
-            left_image_rate=float(ok["left_image"].mean()) if n else np.nan,
-            joint_limit_rate=float(ok["joint_limit"].mean()) if n else np.nan,
-            singular_rate=float(ok["singular"].mean()) if n else np.nan,
-            depth_error_first_median=float(ok["depth_error_first"].median()) if n else np.nan,
-            depth_error_rms_median=float(ok["depth_error_rms"].median()) if n else np.nan,
-        )
-        rows.append(row)
-    cols = ["condition", *CONDITION_COLUMNS] + [
-        k for k in rows[0] if k not in CONDITION_COLUMNS and k != "condition"
-    ]
-    return pd.DataFrame(rows)[cols]
-
-
-def format_condition_summary(s) -> str:
-    """The summary as a fixed-width text table (varying factors only)."""
-    varying = [c for c in CONDITION_COLUMNS if s[c].nunique() > 1]
-    cols = ["condition", *varying, "valid_starts", "success_rate", "success_lo", "success_hi"]
-    cols += ["settling_median_s", "settling_p90_s", "final_error_median_px", "depth_error_first_median"]
-    fmt = {c: "{:.3f}".format for c in cols if s[c].dtype.kind == "f"}
-    return s[cols].to_string(index=False, formatters=fmt)
-
-
 def finish(
     cfg: StudyConfig, out: str | Path, *, timing: dict | None = None, devices: int = 1, processes: int = 1
 ) -> dict:
-    """Merge the chunks, write ``episodes.parquet``, the summary files and plots.
-    Returns the summary dict (also ``summary.json``)."""
+    """Merge the chunks, write ``episodes.parquet``, the summary files and plots,
+    then ``summary.json`` and (last) ``job.json`` marked complete. Returns the
+    summary dict (also ``summary.json``).
+
+    A failure after the merge loses nothing: every file that can still be
+    written is written (``summary.json`` lists what failed under ``failed``)
+    and a :class:`StudyError` says what failed; ``jaxservo merge`` retries.
+    """
     from jaxservo.plots import study_figures
 
     out = Path(out)
@@ -314,33 +293,60 @@ def finish(
     _write_parquet(out / "episodes.parquet", table)
     write_json(out / "columns.json", docs)
     df = table.to_pandas()
-    s = condition_summary(df)
-    with _atomic(out / "summary.csv", "w") as f:
-        s.to_csv(f, index=False)
-    text = format_condition_summary(s)
-    atomic_write_text(out / "summary.txt", text + "\n")
-    figures = study_figures(df, s, out)
+    failed: list[str] = []
+    s, text, figures = None, "", []
+    try:
+        s = condition_summary(df)
+        with atomic_open(out / "summary.csv", "w") as f:
+            s.to_csv(f, index=False)
+        text = format_condition_summary(s)
+        atomic_write_text(out / "summary.txt", text + "\n")
+    except Exception as e:  # the finishing step must not lose the table
+        failed.append(f"the per-condition summary: {type(e).__name__}: {e}")
+    if s is not None:
+        try:
+            figures = study_figures(df, s, out)
+        except Exception as e:
+            failed.append(f"the figures: {type(e).__name__}: {e}")
+    ok = df["start_ok"].to_numpy(bool)
     summary = {
         "name": cfg.name,
         "backend": cfg.backend,
         "episodes": cfg.n_episodes,
         "conditions": len(cfg.conditions),
-        "valid_starts": int(df["start_ok"].sum()),
-        "success_rate": float(df.loc[df["start_ok"], "converged"].mean()),
+        "valid_starts": int(ok.sum()),
+        "success_rate": float(df["converged"].to_numpy(bool)[ok].mean()) if ok.any() else float("nan"),
         "devices_per_process": devices,
         "processes": processes,
         "timing": timing or {},
         "figures": [str(p.name) for p in figures],
-        "by_condition": s.to_dict(orient="records"),
+        "by_condition": s.to_dict(orient="records") if s is not None else None,
+        "failed": failed,
+        **io.provenance(),
     }
     if timing and timing.get("episodes_run"):
         summary["timing"]["episodes_per_s"] = timing["episodes_run"] / max(timing["total_s"], 1e-9)
     write_json(out / "summary.json", summary)
+    if failed:
+        raise FinishError(
+            f"{out}: episodes.parquet and summary.json are written, but {'; '.join(failed)}"
+            f" (run 'jaxservo merge {out}' to retry)"
+        )
+    io.mark_complete(out, "study")
     summary["text"] = text
     return summary
 
 
 def load_study(out: str | Path) -> StudyConfig:
     """The resolved :class:`StudyConfig` saved in the study folder ``out``
-    (``out/config.yaml``), e.g. to merge or summarise it again."""
-    return cfgmod.load(StudyConfig, Path(out) / "config.yaml")
+    (``out/config.yaml``), e.g. to merge or summarise it again. Raises
+    :class:`StudyError` if ``out`` is not a study folder."""
+    out = Path(out)
+    if not out.is_dir():
+        raise StudyError(f"{out}: not a folder (expected a study folder)")
+    job = io.read_job(out)
+    if job is not None and job.get("job") != "study":
+        raise StudyError(f"{out}: holds a '{job.get('job')}' result, not a study")
+    if not (out / "config.yaml").is_file() or not (out / "chunks").is_dir():
+        raise StudyError(f"{out}: not a study folder (expected config.yaml and chunks/)")
+    return cfgmod.load(StudyConfig, out / "config.yaml")

@@ -9,6 +9,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxservo._checks import check_shape
+
 Array = jax.Array
 
 
@@ -29,6 +31,7 @@ def so3_exp(w: Array) -> Array:
 
     Smooth at ``w = 0`` (Taylor branch with a double ``where``), so gradients are finite.
     """
+    check_shape("so3_exp", "w", w, (3,))
     theta2 = jnp.sum(w * w)
     small = theta2 < 1e-8
     theta2_safe = jnp.where(small, 1.0, theta2)
@@ -40,7 +43,11 @@ def so3_exp(w: Array) -> Array:
 
 
 def transform_points(R_a_b: Array, t_a_b: Array, p_b: Array) -> Array:
-    """Points ``p_b`` (n, 3) in frame b -> frame a: ``R_a_b p_b + t_a_b``."""
+    """Points ``p_b`` (n, 3) in frame b -> frame a: ``R_a_b p_b + t_a_b``; ``R_a_b``
+    (3, 3), ``t_a_b`` (3,)."""
+    check_shape("transform_points", "R_a_b", R_a_b, (3, 3))
+    check_shape("transform_points", "t_a_b", t_a_b, (3,))
+    check_shape("transform_points", "p_b", p_b, (None, 3))
     return p_b @ R_a_b.T + t_a_b[None, :]
 
 
@@ -50,6 +57,7 @@ def se3_exp(xi: Array) -> tuple[Array, Array]:
     ``t = V(w) v`` with ``V = I + (1 - cos th) / th^2 K + (th - sin th) / th^3 K^2``;
     smooth at ``w = 0`` (Taylor branch with a double ``where``).
     """
+    check_shape("se3_exp", "xi", xi, (6,))
     v, w = xi[:3], xi[3:]
     theta2 = jnp.sum(w * w)
     small = theta2 < 1e-8
@@ -65,6 +73,7 @@ def se3_exp(xi: Array) -> tuple[Array, Array]:
 def so3_log(R: Array) -> Array:
     """Rotation matrix (3, 3) -> rotation vector (3,) [rad], the inverse of :func:`so3_exp`
     for angles below pi (smooth at the identity; less accurate within ~1e-4 rad of pi)."""
+    check_shape("so3_log", "R", R, (3, 3))
     w = 0.5 * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     s2 = jnp.sum(w * w)
     small = s2 < 1e-12

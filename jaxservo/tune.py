@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo.camera import normalize
-from jaxservo.config import require
+from jaxservo.config import Label, Seed, require
 from jaxservo.ibvs import Gain
 from jaxservo.joint_control import PIGains
 from jaxservo.scenario import GainConfig, RunConfig, Scenario
@@ -156,7 +156,7 @@ class TuneConfig:
       seed: PRNG seed of the poses and the pixel noise.
     """
 
-    name: str = "tune"
+    name: Label = "tune"
     backend: Literal["camera", "arm"] = "arm"
     scenario: RunConfig = RunConfig(compare_rules=False, duration=15.0)
     poses: PoseSampling = PoseSampling(
@@ -170,7 +170,7 @@ class TuneConfig:
     optimizer: OptimizerConfig = OptimizerConfig()
     gradient: Literal["reverse", "forward"] = "reverse"
     grid: GridConfig = GridConfig()
-    seed: int = 0
+    seed: Seed = 0
 
     def check(self, prefix: str = "") -> None:
         p = prefix

@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo import config as cfgmod
-from jaxservo.io import _atomic, atomic_write_text, claim_folder, write_json, write_yaml
+from jaxservo import io
+from jaxservo.io import atomic_open, atomic_write_text, write_json, write_yaml
 from jaxservo.scenario import build_scenario
 from jaxservo.tune import (
     LossTerms,
@@ -72,17 +73,33 @@ def _compiled(cfg: TuneConfig):
 
 def setup(cfg: TuneConfig):
     """The scenario and the training and held-out batches of ``cfg``."""
-    sc = build_scenario(cfg.scenario)
+    try:
+        sc = build_scenario(cfg.scenario)
+    except cfgmod.ConfigError as e:
+        raise e.under("scenario.") from None
     train = jax.jit(scenarios, static_argnums=(0, 2, 3))(cfg, sc, 0, cfg.train_episodes)
     heldout = jax.jit(scenarios, static_argnums=(0, 2, 3))(cfg, sc, 1, cfg.heldout_episodes)
     return sc, train, heldout
 
 
-def _check_folder(cfg: TuneConfig, out: Path) -> None:
-    if not claim_folder(out, cfgmod.to_dict(cfg)):
+def _check_folder(cfg: TuneConfig, out: Path, *, claim: bool) -> None:
+    """Check (``claim=False``: writing nothing) or claim ``out`` for ``cfg``: a new
+    or empty folder, or this tuning run's own (then a leftover ``*.tmp`` of a
+    killed run is removed)."""
+    try:
+        io.check_folder(out, "tune", resumable=True)
+    except io.FolderError as e:
+        raise TuneError(str(e).removeprefix("--out ")) from None
+    resolved = cfgmod.to_dict(cfg)
+    same = (
+        io.claim_folder(out, resolved, job="tune") if claim else io.same_config(out / "config.yaml", resolved)
+    )
+    if not same:
         raise TuneError(
             f"{out} holds a tuning run of another config ({out / 'config.yaml'}); use another --out"
         )
+    if claim:
+        io.remove_partial_files(out)
 
 
 def _peak_rss_gb() -> float:
@@ -110,7 +127,7 @@ def _mean(x, used) -> float:
 def _write_csv(path: Path, rows: list[dict]) -> None:
     import pandas as pd
 
-    with _atomic(path, "w") as f:
+    with atomic_open(path, "w") as f:
         pd.DataFrame(rows).to_csv(f, index=False)
 
 
@@ -128,7 +145,6 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
     """The optax loop from ``initial_params`` (or from ``state.npz``): one masked
     gradient of the training batch per step, each step saved as it ends (then
     ``on_step(k)`` is called). Returns the history rows and the last theta."""
-    from tqdm import tqdm
 
     grad_fn = _compiled(cfg)[0]
     dtype = sc.arm.q_min.dtype
@@ -149,9 +165,11 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
         state = jax.tree.unflatten(treedef, leaves)
         rows = rows[:start]
     steps = cfg.optimizer.steps
-    bar = tqdm(
-        total=steps, initial=start, desc=f"tune {cfg.name} [{cfg.backend}]", unit="step", disable=not progress
+    bar = io.progress_bar(
+        steps, f"tune {cfg.name} [{cfg.backend}]", unit="step", initial=start, enabled=progress
     )
+    if start < steps and progress:
+        io.announce(f"compiling the {cfg.gradient}-mode gradient of the rollout; the first step waits for it")
     import optax
 
     with bar:
@@ -176,9 +194,9 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
             _write_csv(out / "history.csv", rows)
             leaves = jax.tree.leaves(state)
             arrays = {f"s{i}": np.asarray(x) for i, x in enumerate(leaves)}
-            with _atomic(out / "state.npz", "wb") as f:
+            with atomic_open(out / "state.npz", "wb") as f:
                 np.savez(f, step=k + 1, theta=np.asarray(theta), **arrays)
-            bar.set_postfix(loss=f"{row['loss']:.4g}", masked=row["masked"])
+            bar.set_postfix_str(f"loss={row['loss']:.4g}, masked={row['masked']}")
             bar.update(1)
             if on_step is not None:
                 on_step(k)
@@ -188,8 +206,6 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
 def grid_search(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True) -> list[dict]:
     """The training loss at every grid point (forward only), ``grid.batch`` points
     per compiled call, each batch appended to ``grid.csv`` as it finishes."""
-    from tqdm import tqdm
-
     if cfg.grid.points == 0:
         return []
     grid_fn = _compiled(cfg)[2]
@@ -198,9 +214,9 @@ def grid_search(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True) ->
     rows = _read_csv(out / "grid.csv")
     B = cfg.grid.batch
     ok = np.asarray(batch.ok)
-    with tqdm(
-        total=len(thetas), initial=len(rows), desc="grid search", unit="pt", disable=not progress
-    ) as bar:
+    if len(rows) < len(thetas) and progress:
+        io.announce(f"compiling the grid search's forward batch ({B} points per call)")
+    with io.progress_bar(len(thetas), "grid search", unit="pt", initial=len(rows), enabled=progress) as bar:
         for g in range(len(rows), len(thetas), B):
             th = thetas[g : g + B]
             pad = np.concatenate([th, np.repeat(th[-1:], B - len(th), axis=0)])  # one compiled shape
@@ -226,10 +242,11 @@ def grid_search(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True) ->
     return rows
 
 
-def evaluate(cfg: TuneConfig, sc, batch, thetas: dict) -> list[dict]:
+def evaluate(cfg: TuneConfig, sc, batch, thetas: dict, progress: bool = False) -> list[dict]:
     """Each named theta on ``batch`` (forward): mean loss and terms, convergence
     rate, median settling time and final error over the episodes with a start."""
     rows = []
+    bar = io.progress_bar(len(thetas), "held-out evaluation", unit="gains", enabled=progress)
     for name, th in thetas.items():
         t, used = _forward(cfg, sc, th, batch)
         ts = t.settling_time[used]
@@ -245,6 +262,8 @@ def evaluate(cfg: TuneConfig, sc, batch, thetas: dict) -> list[dict]:
                 **{k: v for k, v in natural(cfg, th).items() if k == "gain" or cfg.tune_pi != "none"},
             }
         )
+        bar.update(1)
+    bar.close()
     return rows
 
 
@@ -269,10 +288,10 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
     from jaxservo import plots
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    _check_folder(cfg, out)
+    _check_folder(cfg, out, claim=False)
     t0 = time.perf_counter()
     sc, batch, heldout = setup(cfg)
+    _check_folder(cfg, out, claim=True)
     t1 = time.perf_counter()
     tr = train(cfg, sc, batch, out, progress, on_step)
     t2 = time.perf_counter()
@@ -293,7 +312,7 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
         gi = int(np.nanargmin([r["loss"] for r in grid]))
         grid_best = grid[gi]
         compare["grid_best"] = np.asarray([grid_best[n] for n in param_names(cfg)])
-    ev = evaluate(cfg, sc, heldout, compare)
+    ev = evaluate(cfg, sc, heldout, compare, progress)
     t5 = time.perf_counter()
     text = format_evaluation(ev)
     atomic_write_text(out / "evaluation.txt", text + "\n")
@@ -335,7 +354,7 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
             "heldout_evaluation": t5 - t4,
         },
         "peak_rss_GiB": _peak_rss_gb(),
-        "devices": [str(d) for d in jax.devices()],
+        **io.provenance(),
     }
     summary["figures"] = [
         str(p.name)
@@ -344,6 +363,7 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
         )
     ]
     write_json(out / "summary.json", summary)
+    io.mark_complete(out, "tune")
     summary["text"] = _format_summary(summary) + "\n\n" + text
     return summary
 

@@ -34,16 +34,17 @@ import numpy as np
 from jaxservo.arm import load_mj_model
 from jaxservo.arm_c import c_camera_jacobian, c_frame_physics
 from jaxservo.camera import project, rotation_mujoco_to_camera
-from jaxservo.config import ConfigError, require
+from jaxservo.config import ConfigError, Seed, require
 from jaxservo.depth import two_triplet_depths
 from jaxservo.detect import Detection, DetectorConfig, detect_square
 from jaxservo.geometry import square
 from jaxservo.joint_control import PIGains, pi_init
-from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT, _stats
+from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT
 from jaxservo.render import Renderer
 from jaxservo.sampling import sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, run_scenario
 from jaxservo.sim_arm import settling, vision_init, vision_step
+from jaxservo.stats import error_summary
 from jaxservo.transforms import transform_points
 
 #: The sampled face faces the camera at R_c_o = I with its normal away from it;
@@ -79,14 +80,19 @@ class VisionDepthConfig:
     centre_fraction: float = 0.6
     detector: DetectorConfig = DetectorConfig()
     supersample: int = 2
-    seed: int = 0
+    seed: Seed = 0
 
     def check(self, prefix: str = "") -> None:
         p = prefix
         require(len(self.depth_ranges) > 0, p + "depth_ranges", "at least one range", self.depth_ranges)
         for i, (lo, hi) in enumerate(self.depth_ranges):
             require(0.1 <= lo <= hi <= 1.5, f"{p}depth_ranges[{i}]", "0.1 <= min <= max <= 1.5 m", [lo, hi])
-        require(self.poses_per_range > 0, p + "poses_per_range", "a positive integer", self.poses_per_range)
+        require(
+            1 <= self.poses_per_range <= 10**5,
+            p + "poses_per_range",
+            "an integer in [1, 10**5]",
+            self.poses_per_range,
+        )
         require(0 <= self.max_tilt_deg < 60, p + "max_tilt_deg", "an angle in [0, 60) deg", self.max_tilt_deg)
         require(
             0 < self.centre_fraction <= 0.8,
@@ -125,11 +131,11 @@ def _depth_rows(z, valid, rel, z_true) -> dict:
     d = rel[valid]
     return {
         "valid_rate": float(valid.mean()),
-        "depth_error": _stats(err),
+        "depth_error": error_summary(err),
         "depth_error_mean": float(err.mean()) if err.size else float("nan"),
         "triplet_difference": {
-            "vertex_1": _stats(d[:, 0]),
-            "vertex_2": _stats(d[:, 1]),
+            "vertex_1": error_summary(d[:, 0]),
+            "vertex_2": error_summary(d[:, 1]),
             "max": float(d.max()) if d.size else float("nan"),
             "fraction_above_paper_max": float(np.mean(d.max(axis=1) > 0.0122)) if d.size else float("nan"),
         },
@@ -142,7 +148,7 @@ def _pixel_rows(e: np.ndarray) -> dict:
     return {
         "rms_per_coordinate_px": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
         "mean_px": e.reshape(-1, 2).mean(axis=0).tolist() if e.size else [float("nan")] * 2,
-        "vertex_error_px": _stats(vertex),
+        "vertex_error_px": error_summary(vertex),
     }
 
 

@@ -52,8 +52,8 @@ def run_depth_job(
         res = run_vision_depth(cfg, r, arm, progress, keep)
     text = format_vision_depth(res)
     io.atomic_write_text(out / "tables.txt", text + "\n")
-    io.write_json(out / "results.json", {"config": cfgmod.to_dict(cfg), "results": res})
     plots.image_strip(examples, out / "examples.png", columns=len(examples), width=640)
+    io.write_json(out / "results.json", {"config": cfgmod.to_dict(cfg), "results": res, **io.provenance()})
     return {"results": res, "text": text, "figures": ["examples.png"]}
 
 
@@ -103,6 +103,8 @@ def run_servo_job(
     )
     text = format_servo(summary)
     io.atomic_write_text(out / "summary.txt", text + "\n")
-    io.write_json(out / "summary.json", {"config": cfgmod.to_dict(cfg), "summary": summary})
     io.write_npz(out / "history.npz", h)
+    io.write_json(
+        out / "summary.json", {"config": cfgmod.to_dict(cfg), "summary": summary, **io.provenance()}
+    )
     return {"summary": summary, "history": h, "text": text, "figures": figures}

@@ -67,6 +67,8 @@ def test_bad_run_config_names_the_field(tmp_path, capsys, yaml_text, field):
     p.write_text(yaml_text)
     with pytest.raises(cfgmod.ConfigError) as e:
         build_scenario(cfgmod.load(RunConfig, p))
-    assert e.value.field == field
+    assert field in e.value.field.split(", ")  # a pose is named by the fields that define it
     assert main(["run", "--config", str(p), "--out", str(tmp_path / "o")]) == 2
-    assert f"'{field}'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"'{e.value.field}'" in err and str(p) in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()

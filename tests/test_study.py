@@ -16,8 +16,9 @@ import pandas as pd
 import pytest
 
 from jaxservo import config as cfgmod
+from jaxservo.stats import wilson_interval
 from jaxservo.study import METRIC_DOCS, StudyConfig
-from jaxservo.study_runner import StudyError, chunk_path, merge, n_chunks, run_study, wilson_interval
+from jaxservo.study_runner import StudyError, chunk_path, merge, n_chunks, run_study
 from tests import _study_jobs
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -123,10 +123,7 @@ def test_detector_reports_failures_and_keeps_labels():
     uv, circle = _square_view(cam, jax.random.PRNGKey(3), depth_range=(0.3, 0.3))
     for image, reason in (
         (np.full((1024, 1280), 200, np.uint8), "no dark convex quadrilateral"),
-        (
-            _synthetic(uv - uv.min(axis=0) - 20.0, marker=None),
-            "no dark convex quadrilateral",
-        ),  # cut by the border
+        (_synthetic(uv - uv.min(axis=0) - 20.0, marker=None), detect.PARTLY_OUTSIDE),  # cut by the border
         (_synthetic(uv, marker=None), "vertex 1 not identified"),  # no marker, no reference
     ):
         det = detect.detect_square(image)
