@@ -20,7 +20,9 @@ Ctrl-C exits with 130 and says what was kept.
 
 from __future__ import annotations
 
+import _thread
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import sys
@@ -412,9 +414,40 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _no_lost_interrupts():
+    """Ctrl-C that lands in a garbage-collection callback or a ``__del__`` (JAX
+    has one that runs often) is printed as "Exception ignored" and lost, and the
+    job goes on. Raise it again in the main thread instead, once the callback has
+    returned (from a timer thread 50 ms later: raised here, it would be lost again), and
+    print no traceback."""
+    import threading
+
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            timer = threading.Timer(0.05, _thread.interrupt_main)
+            timer.daemon = True
+            timer.start()
+        else:
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        yield
+    finally:
+        sys.unraisablehook = previous
+
+
 def main(argv: list[str] | None = None) -> int:
     """The ``jaxservo`` command: returns the exit status (0, 1 on a failure of the
     job itself, 2 on bad input, 130 on Ctrl-C)."""
+    with _no_lost_interrupts():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     from jaxservo import config as cfgmod
     from jaxservo import io

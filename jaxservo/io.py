@@ -247,9 +247,10 @@ def same_config(saved: str | Path, resolved: dict) -> bool:
 
 
 def _has_results(out: Path) -> bool:
-    """Whether ``out`` holds anything besides the claim files and empty folders."""
+    """Whether ``out`` holds anything besides the claim files, empty folders and
+    temporary files (a write that was cut short)."""
     for p in out.rglob("*"):
-        if p.is_file() and not (p.parent == out and p.name in _CLAIM_FILES):
+        if p.is_file() and p.suffix != ".tmp" and not (p.parent == out and p.name in _CLAIM_FILES):
             return True
     return False
 
@@ -273,15 +274,15 @@ def job_folder(
     while not p.exists():
         created.insert(0, p)
         p = p.parent
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise FolderError(f"--out {out}: cannot create it ({e.strerror or e})") from None
-    before = {q.name for q in out.iterdir()}
-    if resumable:
-        remove_partial_files(out)
+    before = {q.name for q in out.iterdir()} if out.is_dir() else set()
     t0 = time.time()
-    try:
+    try:  # everything from the first folder made on, so an interrupt anywhere is undone
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise FolderError(f"--out {out}: cannot create it ({e.strerror or e})") from None
+        if resumable:
+            remove_partial_files(out)
         if mode == "resume" or resumable:
             if not claim_folder(out, resolved, job):
                 raise FolderError(
@@ -293,10 +294,12 @@ def job_folder(
             write_yaml(out / "config.yaml", resolved)
         yield out
     except BaseException:
-        if not _has_results(out):
+        if out.is_dir() and not _has_results(out):
             for name in _CLAIM_FILES:
                 if name not in before:
                     (out / name).unlink(missing_ok=True)
+            if not before:
+                remove_partial_files(out)
             for d in reversed(created):
                 with contextlib.suppress(OSError):
                     if d.is_dir() and not any(d.rglob("*")):

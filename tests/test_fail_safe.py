@@ -618,3 +618,31 @@ def test_ctrl_c_in_a_study_keeps_its_chunks_and_resumes(tmp_path):
     assert summary["failed"] == [] and summary["episodes"] == 12
     assert {r["converged"] for r in summary["by_condition"]} == {3}
     assert {r["settling_median_s"] for r in summary["by_condition"]} == {1.0}  # over the settled ones
+
+
+def test_ctrl_c_in_a_gc_callback_is_not_lost(tmp_path):
+    """Python swallows a KeyboardInterrupt raised in a garbage-collection callback
+    (printing "Exception ignored"); the command re-raises it and stops."""
+    import gc
+    import time
+
+    def cb(phase, info):
+        if phase == "start":
+            gc.callbacks.remove(cb)
+            raise KeyboardInterrupt
+
+    def job(*a, **k):
+        gc.callbacks.append(cb)
+        gc.collect()
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 5:  # the re-raised interrupt lands here
+            time.sleep(0.01)
+        raise AssertionError("the interrupt was lost")
+
+    out = tmp_path / "o"
+    with mock.patch("jaxservo.paper.run_depth_tables", job):
+        rc, _, stderr = _cli(
+            ["depth-tables", "--config", str(ROOT / "configs/depth_tables_quick.yaml"), "--out", str(out)]
+        )
+    assert rc == 130 and "Exception ignored" not in stderr and "Traceback" not in stderr, stderr
+    assert not out.exists()
