@@ -235,7 +235,7 @@ class _Loader(yaml.SafeLoader):
         return super().construct_mapping(node, deep)
 
 
-class _Duplicate(Exception):
+class _Duplicate(yaml.YAMLError):
     def __init__(self, key: str, line: int):
         self.key, self.line = key, line
 
@@ -266,6 +266,12 @@ _Loader.add_implicit_resolver(
 )
 
 
+def parse_yaml(text: str) -> Any:
+    """The YAML document ``text`` as jaxservo reads configs: YAML 1.2 numbers
+    (``1e-3``, ``017`` = 17, ``0o17``, ``0x1F``), duplicate keys refused."""
+    return yaml.load(text, Loader=_Loader)
+
+
 def read_yaml(path: str | Path) -> Any:
     """The YAML document of ``path``; every problem with the file (missing, a
     folder, unreadable, not UTF-8, bad syntax, empty, duplicate keys) raises a
@@ -284,7 +290,7 @@ def read_yaml(path: str | Path) -> Any:
     except OSError as e:
         raise fail("a readable file", e.strerror or type(e).__name__) from None
     try:
-        data = yaml.load(text, Loader=_Loader)
+        data = parse_yaml(text)
     except _Duplicate as e:
         raise fail("each field once", f"'{e.key}' twice (line {e.line})") from None
     except yaml.YAMLError as e:

@@ -39,18 +39,18 @@ class FolderError(ValueError):
     holding files of another job or of the user. The message is one line."""
 
 
-def _plain(x: Any) -> Any:
+def plain_data(x: Any) -> Any:
     """JSON-able data. Non-finite floats: ``+inf`` -> ``"inf"`` (e.g. a settling
     time of an episode that never settled), ``-inf`` -> ``"-inf"``, NaN (not a
     number: no data) -> ``null``."""
     if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
+        return {str(k): plain_data(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
+        return [plain_data(v) for v in x]
     if isinstance(x, np.ndarray) or hasattr(x, "__array__"):
-        return _plain(np.asarray(x).tolist())
+        return plain_data(np.asarray(x).tolist())
     if isinstance(x, np.generic):
-        return _plain(x.item())
+        return plain_data(x.item())
     if isinstance(x, float) and not math.isfinite(x):
         return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
     return x
@@ -101,11 +101,11 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 
 def write_json(path: str | Path, data: Any) -> Path:
-    return atomic_write_text(path, json.dumps(_plain(data), indent=2, allow_nan=False) + "\n")
+    return atomic_write_text(path, json.dumps(plain_data(data), indent=2, allow_nan=False) + "\n")
 
 
 def write_yaml(path: str | Path, data: Any) -> Path:
-    return atomic_write_text(path, yaml.safe_dump(_plain(data), sort_keys=False))
+    return atomic_write_text(path, yaml.safe_dump(plain_data(data), sort_keys=False))
 
 
 def write_npz(path: str | Path, arrays: dict) -> Path:
@@ -241,7 +241,7 @@ def same_config(saved: str | Path, resolved: dict) -> bool:
     if not saved.exists():
         return True
     try:
-        return yaml.safe_load(saved.read_text()) == json.loads(json.dumps(_plain(resolved)))
+        return yaml.safe_load(saved.read_text()) == json.loads(json.dumps(plain_data(resolved)))
     except (OSError, yaml.YAMLError, UnicodeDecodeError):
         return False
 

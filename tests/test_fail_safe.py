@@ -299,7 +299,7 @@ def test_unreadable_config_files(tmp_path):
 
 
 def test_numbers_as_yaml_12_reads_them():
-    load = lambda s: yaml.load(s, Loader=cfgmod._Loader)  # noqa: E731
+    load = cfgmod.parse_yaml
     assert load("a: 1e-3\nb: 1.5e3\nc: -2E+2\nd: .5\n") == {"a": 1e-3, "b": 1500.0, "c": -200.0, "d": 0.5}
     assert load("a: 017\nb: 0o17\nc: 0x1F\nd: 1_000\ne: 1:30\n") == {
         "a": 17,
@@ -505,7 +505,7 @@ def test_resumable_folder_removes_partial_files(tmp_path):
 
 
 def test_non_finite_json_is_told_apart():
-    assert io._plain({"never": math.inf, "nan": math.nan, "x": np.float64(-np.inf)}) == {
+    assert io.plain_data({"never": math.inf, "nan": math.nan, "x": np.float64(-np.inf)}) == {
         "never": "inf",
         "nan": None,
         "x": "-inf",
