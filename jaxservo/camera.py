@@ -35,7 +35,7 @@ class Camera:
 
     ``fx, fy, cx, cy`` (pixels) are traced leaves, so a batch of cameras can be
     ``vmap``-ed over and differentiated; ``width, height`` (pixels) are static.
-    No skew and no distortion (RECONSTRUCTION.md section 1).
+    No skew and no distortion (docs/model.md section 1).
 
     ``width`` and ``height`` must be positive ints (``ValueError`` otherwise).
     The intrinsics are not checked here (they may be traced): the depth solvers
@@ -111,7 +111,7 @@ def project(camera: Camera, p_c: Array, *, z_min: float = 1e-9) -> Array:
 
 def normalize(camera: Camera, uv: Array) -> Array:
     """Pixels ``(..., 2)`` -> normalized image coordinates ``xy = (X, Y)``, ``(..., 2)``:
-    ``X = (u - cx) / fx``, ``Y = (v - cy) / fy`` (RECONSTRUCTION.md section 1)."""
+    ``X = (u - cx) / fx``, ``Y = (v - cy) / fy`` (docs/model.md section 1)."""
     check_shape("normalize", "uv", uv, (..., 2))
     x = (uv[..., 0] - camera.cx) / camera.fx
     y = (uv[..., 1] - camera.cy) / camera.fy
@@ -135,7 +135,7 @@ def ray(camera: Camera, uv: Array) -> Array:
 
 
 def quantize(uv: Array) -> Array:
-    """Round pixels ``(..., 2)`` to integers (the paper's measurement, RECONSTRUCTION.md
+    """Round pixels ``(..., 2)`` to integers (the paper's measurement, docs/model.md
     section 1: uniform error on [-0.5, 0.5] px, rms 0.29 px), with a
     straight-through (identity) gradient."""
     check_shape("quantize", "uv", uv, (..., 2))

@@ -2,7 +2,7 @@
 
 Features are normalized image coordinates ``s = (X_1, Y_1, ..., X_n, Y_n)``,
 the error is ``e = s - s*`` and a camera twist ``v_c = (v, w)`` (camera frame,
-m/s and rad/s) moves them as ``ds/dt = L_s v_c`` (RECONSTRUCTION.md section 2).
+m/s and rad/s) moves them as ``ds/dt = L_s v_c`` (docs/model.md section 2).
 The control law is ``v_c = -lambda pinv(L_hat) e``.
 
 Controllers follow optax: a :class:`Controller` is a NamedTuple of pure

@@ -4,7 +4,7 @@ with gravity compensation, torque limits and anti-windup.
 ``tau = b(q, qdot) + K_p (qdot_d - qdot) + K_i integral(qdot_d - qdot) dt``,
 clipped to ``[-tau_max, tau_max]`` [N m], where ``b`` is MuJoCo's bias force
 ``qfrc_bias`` (gravity plus Coriolis and centrifugal terms; at the servo's low
-speeds it is the gravity torque ``g(q)`` of RECONSTRUCTION.md section 2).
+speeds it is the gravity torque ``g(q)`` of docs/model.md section 2).
 Anti-windup by conditional integration: where a joint saturates and its error
 pushes further into the limit, its integral is held.
 

@@ -109,7 +109,7 @@ class DepthTablesConfig:
 
 
 def rounding_prediction(depth: float, focal_px: float, side: float) -> float:
-    """RECONSTRUCTION.md: rms relative depth error from rounding alone, ``0.41 Z / (f L)``."""
+    """docs/model.md section 3: rms relative depth error from rounding alone, ``0.41 Z / (f L)``."""
     return 0.41 * depth / (focal_px * side)
 
 

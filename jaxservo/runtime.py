@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 
-#: XLA's CPU flag the entry points set (DEVELOPERS.md: MJX batches about 100x
+#: XLA's CPU flag the entry points set (docs/scale.md: MJX batches about 100x
 #: faster on CPU without the fusion emitters; pinned jaxlib 0.10.2).
 XLA_CPU_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 #: The persistent compilation cache, unless ``JAXSERVO_JAX_CACHE`` names another.

@@ -6,7 +6,7 @@ arrays explicitly and the library keeps their dtype.
 
 import os
 
-# Entry point: set the XLA CPU flag before JAX starts (DEVELOPERS.md).
+# Entry point: set the XLA CPU flag before JAX starts (docs/scale.md).
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax  # noqa: E402

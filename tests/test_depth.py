@@ -102,7 +102,7 @@ def test_face_exact_pixels(dtype, tol_median, tol_max):
 
 @pytest.mark.parametrize("depth_range", [(0.24, 0.29), (0.59, 0.64)])
 def test_face_rounded_pixels_match_rounding_prediction(depth_range):
-    """RECONSTRUCTION.md: sigma_Z / Z ~ 0.41 Z / (f L) from rounding alone."""
+    """docs/model.md section 3: sigma_Z / Z ~ 0.41 Z / (f L) from rounding alone."""
     P = random_squares(seed=22, n=1500, depth_range=depth_range, max_tilt=0.5)
     uv = jnp.asarray(np.round(project(P)))
     r = face_solver(jnp.float64)(uv, jnp.full(len(P), 0.02))
