@@ -59,7 +59,7 @@ class _Job:
     (file names) and ``files`` (the main result files, printed last)."""
 
     name: str
-    config: Callable[[], type]
+    config: type
     run: Callable[[Any, Path, argparse.Namespace], dict]
     dtype: Callable[[Any], str] = lambda cfg: "float64"
     preflight: Callable[[Any], None] = lambda cfg: None
@@ -182,6 +182,23 @@ def _vision(cfg, out: Path, args) -> dict:
     return {"text": res["text"], "figures": res["figures"], "files": {"results": out}}
 
 
+def _nested_scenario_reachable(cfg) -> None:
+    _scenario_reachable(cfg.scenario, "scenario.")
+
+
+def _resumable(name: str, config: type, run) -> _Job:
+    """A job over ``config.scenario`` that resumes in ``results/NAME-<cfg.name>``."""
+    return _Job(
+        name,
+        config,
+        run,
+        dtype=lambda c: c.scenario.dtype,
+        preflight=_nested_scenario_reachable,
+        resumable=True,
+        default_out=lambda c: f"{name}-{c.name}",
+    )
+
+
 def _jobs() -> dict[str, _Job]:
     from jaxservo.compare import CompareConfig
     from jaxservo.paper import DepthTablesConfig
@@ -190,42 +207,16 @@ def _jobs() -> dict[str, _Job]:
     from jaxservo.tune import TuneConfig
     from jaxservo.vision import VisionDepthConfig, VisionServoConfig
 
+    own_dtype = lambda c: c.dtype  # noqa: E731
     return {
-        "run": _Job(
-            "run",
-            lambda: RunConfig,
-            _run_arm,
-            dtype=lambda c: c.dtype,
-            preflight=_scenario_reachable,
-        ),
-        "depth-tables": _Job(
-            "depth-tables", lambda: DepthTablesConfig, _depth_tables, dtype=lambda c: c.dtype
-        ),
-        "compare-opencv": _Job("compare-opencv", lambda: CompareConfig, _compare, dtype=lambda c: c.dtype),
-        "study": _Job(
-            "study",
-            lambda: StudyConfig,
-            _study,
-            dtype=lambda c: c.scenario.dtype,
-            preflight=lambda c: _scenario_reachable(c.scenario, "scenario."),
-            resumable=True,
-            default_out=lambda c: f"study-{c.name}",
-        ),
-        "tune": _Job(
-            "tune",
-            lambda: TuneConfig,
-            _tune,
-            dtype=lambda c: c.scenario.dtype,
-            preflight=lambda c: _scenario_reachable(c.scenario, "scenario."),
-            resumable=True,
-            default_out=lambda c: f"tune-{c.name}",
-        ),
-        "vision-depth": _Job("vision-depth", lambda: VisionDepthConfig, _vision),
+        "run": _Job("run", RunConfig, _run_arm, dtype=own_dtype, preflight=_scenario_reachable),
+        "depth-tables": _Job("depth-tables", DepthTablesConfig, _depth_tables, dtype=own_dtype),
+        "compare-opencv": _Job("compare-opencv", CompareConfig, _compare, dtype=own_dtype),
+        "study": _resumable("study", StudyConfig, _study),
+        "tune": _resumable("tune", TuneConfig, _tune),
+        "vision-depth": _Job("vision-depth", VisionDepthConfig, _vision),
         "vision-servo": _Job(
-            "vision-servo",
-            lambda: VisionServoConfig,
-            _vision,
-            preflight=lambda c: _scenario_reachable(c.scenario, "scenario."),
+            "vision-servo", VisionServoConfig, _vision, preflight=_nested_scenario_reachable
         ),
     }
 
@@ -275,7 +266,7 @@ def _drive(job: _Job, args) -> int:
     from jaxservo.runtime import configure_jax
 
     path = _config_path(args)
-    cls = job.config()
+    cls = job.config
     source = path or f"the built-in {job.name} config"
     try:
         cfg = cfgmod.load(cls, path) if path else cls()

@@ -83,7 +83,7 @@ def atomic_open(path: str | Path, mode: str = "w") -> Iterator[Any]:
 
 def remove_partial_files(folder: str | Path) -> int:
     """Remove the temporary files :func:`atomic_open` leaves when a process is
-    killed mid-write (``NAME.XXXX.tmp``) in ``folder`` and its subfolders; returns
+    killed mid-write (``NAME.<random>.tmp``) in ``folder`` and its subfolders; returns
     how many."""
     n = 0
     for p in Path(folder).rglob("*.tmp"):
@@ -246,6 +246,21 @@ def same_config(saved: str | Path, resolved: dict) -> bool:
         return False
 
 
+def resume_folder(out: str | Path, job: str, resolved: dict, *, claim: bool, what: str) -> None:
+    """Check (``claim=False``: writing nothing) or claim ``out`` for the resumable
+    ``job`` with config ``resolved``: new, empty, or this config's own folder
+    (claiming then removes the ``*.tmp`` a killed run left). Raises
+    :class:`FolderError`; ``what`` names the other run in the message
+    (``"the results of another study"``)."""
+    out = Path(out)
+    check_folder(out, job, resumable=True)
+    same = claim_folder(out, resolved, job) if claim else same_config(out / "config.yaml", resolved)
+    if not same:
+        raise FolderError(f"--out {out}: holds {what} ({out / 'config.yaml'} differs); choose another folder")
+    if claim:
+        remove_partial_files(out)
+
+
 def _has_results(out: Path) -> bool:
     """Whether ``out`` holds anything besides the claim files, empty folders and
     temporary files (a write that was cut short)."""
@@ -268,7 +283,7 @@ def job_folder(
     resumable job resumes from them; ``job.json`` says ``running``).
     """
     out = Path(out)
-    mode = check_folder(out, job, resumable=resumable, force=force)
+    check_folder(out, job, resumable=resumable, force=force)
     created = []  # the folders this call creates, outermost first
     p = out
     while not p.exists():
@@ -282,13 +297,7 @@ def job_folder(
         except OSError as e:
             raise FolderError(f"--out {out}: cannot create it ({e.strerror or e})") from None
         if resumable:
-            remove_partial_files(out)
-        if mode == "resume" or resumable:
-            if not claim_folder(out, resolved, job):
-                raise FolderError(
-                    f"--out {out}: holds a '{job}' run of another config ({out / 'config.yaml'} differs);"
-                    " choose another folder"
-                )
+            resume_folder(out, job, resolved, claim=True, what=f"a '{job}' run of another config")
         else:
             _write_job(out, job, "running")
             write_yaml(out / "config.yaml", resolved)

@@ -146,25 +146,11 @@ def _write_parquet(path: Path, table) -> None:
 
 
 def _check_folder(cfg: StudyConfig, out: Path, *, claim: bool) -> None:
-    """Check (``claim=False``: writing nothing) or claim ``out`` for ``cfg``: a new
-    or empty folder, or this study's own (then a leftover ``*.tmp`` of a killed
-    run is removed)."""
+    """:func:`jaxservo.io.resume_folder` for ``cfg``, raising :class:`StudyError`."""
     try:
-        io.check_folder(out, "study", resumable=True)
+        io.resume_folder(out, "study", cfgmod.to_dict(cfg), claim=claim, what="the results of another study")
     except io.FolderError as e:
         raise StudyError(str(e).removeprefix("--out ")) from None
-    saved = out / "config.yaml"
-    same = (
-        io.claim_folder(out, cfgmod.to_dict(cfg), job="study")
-        if claim
-        else io.same_config(saved, cfgmod.to_dict(cfg))
-    )
-    if not same:
-        raise StudyError(
-            f"{out} holds the results of another study (its config.yaml differs); use another folder"
-        )
-    if claim:
-        io.remove_partial_files(out)
 
 
 def run_study(

@@ -83,23 +83,11 @@ def setup(cfg: TuneConfig):
 
 
 def _check_folder(cfg: TuneConfig, out: Path, *, claim: bool) -> None:
-    """Check (``claim=False``: writing nothing) or claim ``out`` for ``cfg``: a new
-    or empty folder, or this tuning run's own (then a leftover ``*.tmp`` of a
-    killed run is removed)."""
+    """:func:`jaxservo.io.resume_folder` for ``cfg``, raising :class:`TuneError`."""
     try:
-        io.check_folder(out, "tune", resumable=True)
+        io.resume_folder(out, "tune", cfgmod.to_dict(cfg), claim=claim, what="a tuning run of another config")
     except io.FolderError as e:
         raise TuneError(str(e).removeprefix("--out ")) from None
-    resolved = cfgmod.to_dict(cfg)
-    same = (
-        io.claim_folder(out, resolved, job="tune") if claim else io.same_config(out / "config.yaml", resolved)
-    )
-    if not same:
-        raise TuneError(
-            f"{out} holds a tuning run of another config ({out / 'config.yaml'}); use another --out"
-        )
-    if claim:
-        io.remove_partial_files(out)
 
 
 def _peak_rss_gb() -> float:
