@@ -10,7 +10,8 @@ duration: 20.0                  # [s]
 camera_rate: 30.0               # vision loop [Hz] (33 physics steps: 30.3 Hz)
 physics_dt: 0.001               # inner PI loop and physics [s]
 latency_frames: 0
-depth_rule: paper               # L(s, (Z* + Z_est) / 2)
+interaction: paper              # L_hat = L(s, (Z* + Z) / 2), the paper's form
+depth_source: estimated         # Z: the depth solver's, from the image
 depth_method: paper             # the paper's two triplets
 rounding: true                  # integer pixels, as the paper's simulation
 noise_px: 0.0
@@ -26,6 +27,6 @@ w_max_deg: 30.0                 # [deg/s]
 continuity_rate: null
 settle_px: 1.0
 joint_limits: false             # flag episodes that leave the joint ranges
-compare_rules: true             # the same episode under every depth rule
+compare_rules: true             # the same episode under the six legacy rules' pairs
 seed: 0
 dtype: float64

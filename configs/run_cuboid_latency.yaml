@@ -2,7 +2,7 @@
 # latency, 0.3 px Gaussian pixel noise on top of rounding, and an adaptive gain.
 target: cuboid
 desired_depth: 0.28
-initial_offset: [0.02, 0.02, -0.12]
+initial_offset: [0.02, 0.0, -0.12]
 initial_rotation_deg: [-5.0, 5.0, -40.0]
 duration: 15.0
 latency_frames: 1

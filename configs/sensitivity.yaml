@@ -1,9 +1,11 @@
 # A Monte Carlo sensitivity study of the paper's scenario on the free-flying
 # camera: convergence and depth accuracy against pixel quantization and noise,
-# for each depth rule, from 64 initial poses per condition (rotations of up to
-# +-90 deg about the optical axis). 4 noise levels x 2 roundings x 4 depth rules
-# (true depths, the estimated current ones, the paper's mean, the desired ones)
-# = 32 conditions, 2048 episodes of 20 s at 30 Hz.
+# for each rule, from 64 initial poses per condition (rotations of up to
+# +-90 deg about the optical axis). 4 noise levels x 2 roundings x 3 forms of
+# L_hat (current, the paper's, desired) x 2 depth sources (the true depths, the
+# estimated ones) = 48 conditions, 3072 episodes of 20 s at 30 Hz. The form and
+# the depth error are separate factors (desired/true and desired/estimated are
+# the same law: L(s*, Z*) uses no current depth).
 #   jaxservo study configs/sensitivity.yaml      (run again to resume)
 name: sensitivity
 backend: camera
@@ -24,7 +26,8 @@ poses:
   attempts: 4
 rounding: [true, false]
 noise_px: [0.0, 0.5, 1.0, 2.0]
-depth_rule: ["true", current, paper, desired]   # quote "true": YAML reads it as a boolean
+interaction: [current, paper, desired]    # the form of L_hat
+depth_source: ["true", estimated]         # its depths (quote "true": YAML reads it as a boolean)
 gain:
   - {l0: 0.5, linf: 0.5, l0_slope: 0.0}
 latency_frames: [0]

@@ -16,7 +16,8 @@ scenario:
   physics_dt: 0.001
   rounding: true
   noise_px: 0.0
-  depth_rule: paper
+  interaction: paper
+  depth_source: estimated
   gain: {l0: 0.5, linf: 0.5, l0_slope: 0.0}
   v_max: 0.25
   w_max_deg: 30.0

@@ -23,6 +23,7 @@ SECTIONS = (
     ("jaxservo.p3p", "P3P in closed form"),
     ("jaxservo.depth", "Depth from a known model (equations (17)-(19))"),
     ("jaxservo.ibvs", "The IBVS law (paper section II-B)"),
+    ("jaxservo.vision_law", "The vision law of both simulators"),
     ("jaxservo.sim_camera", "The free-flying camera"),
     ("jaxservo.arm", "The eye-in-hand arm (paper section IV-C)"),
     ("jaxservo.joint_control", "The PI joint loop (Fig. 5)"),

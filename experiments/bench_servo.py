@@ -29,13 +29,15 @@ jax.config.update("jax_enable_x64", True)
 import jaxservo as js  # noqa: E402
 from jaxservo import io  # noqa: E402
 from jaxservo.baselines import opencv_ippe_square  # noqa: E402
-from jaxservo.ibvs import rule_index  # noqa: E402
+from jaxservo.ibvs import form_index, source_index  # noqa: E402
 from jaxservo.sim_camera import Episode, ServoSettings, rollout  # noqa: E402
 
 CAM = js.flea3()
 FACE = js.square(0.02)
 # Never stop early (fixed work per step); normal-equation pseudo-inverse (full-rank L).
-SETTINGS = ServoSettings(dt=0.04, threshold=0.0, pinv_method="normal")
+SETTINGS = ServoSettings(
+    js.VisionSettings(rate=25.0, threshold=0.0, v_max=1.0, w_max=float(np.pi / 2), pinv_method="normal")
+)
 
 
 def episodes(n: int, seed: int = 0, rounding: bool = True) -> Episode:
@@ -55,7 +57,8 @@ def episodes(n: int, seed: int = 0, rounding: bool = True) -> Episode:
         t_w_o=f(np.zeros(3)),
         uv_star=f(uv_star),
         z_star=f(p_cs[:, 2]),
-        rule=f(rule_index("current")),
+        interaction=f(form_index("current")),
+        depth_source=f(source_index("estimated")),
         gain=js.Gain(f(0.5), f(0.5), f(0.0)),
         noise_px=f(0.0),
         rounding=f(rounding),

@@ -89,7 +89,7 @@ def _polygon(image, centre):
     """The contour polygon (4, 2) of the candidate quadrilateral nearest ``centre``
     (the same candidates as detect_square's; the baseline is given the right one)."""
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    cands = detect._candidates(grey, detect.DetectorConfig())
+    cands, _ = detect.quad_candidates(grey, detect.DetectorConfig())
     return min(cands, key=lambda c: float(np.sum((c.mean(axis=0) - centre) ** 2))) if cands else None
 
 
@@ -130,7 +130,7 @@ def bench_detection(m, arm, poses, supersample):
                     ("cv2.cornerSubPix from the contour", sub),
                     ("contour polygon (integer)", poly),
                 ):
-                    cyc = pts if detect._signed_area(pts) < 0 else pts[::-1]
+                    cyc = pts if detect.signed_area(pts) < 0 else pts[::-1]
                     errs[name].append(detect.label_by_reference(cyc, uv) - uv)
     n = len(errs["jaxservo detect_square"])
     rows = {}

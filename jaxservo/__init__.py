@@ -53,19 +53,27 @@ from jaxservo.geometry import (
     TRIPLET_124,
     Cuboid,
     Rectangle,
+    Target,
     pair_distances,
     square,
     triplet_distances,
 )
 from jaxservo.ibvs import (
     DEPTH_RULES,
+    DEPTH_SOURCES,
+    INTERACTION_FORMS,
+    LEGACY_RULES,
     Controller,
+    ControllerFactory,
     ControllerState,
     Gain,
     constant_gain,
+    depths_of,
     estimated_interaction,
     ibvs_controller,
+    interaction_estimate,
     interaction_matrix,
+    make_controller,
     pinv,
     pinv_apply,
     saturate,
@@ -78,7 +86,7 @@ from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
 from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
 from jaxservo.sim_arm import rollout as rollout_arm
-from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, Target
+from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, visp_episode
 from jaxservo.sim_camera import rollout as rollout_camera
 from jaxservo.stats import (
     condition_summary,
@@ -89,10 +97,11 @@ from jaxservo.stats import (
 )
 from jaxservo.study import PoseSampling, StudyConfig, episode_metrics
 from jaxservo.study_runner import StudyError, load_study, run_study
-from jaxservo.transforms import se3_exp, so3_exp, so3_log, transform_points
+from jaxservo.transforms import Pose, se3_exp, so3_exp, so3_log, transform_points, world_to_camera
 from jaxservo.tune import LossConfig, TuneConfig, episode_loss, loss_and_grad
 from jaxservo.tune_runner import TuneError, load_tune, run_tune
 from jaxservo.vision import VisionDepthConfig, VisionServoConfig, run_vision_depth, servo_from_images
+from jaxservo.vision_law import UNIT_CAMERA, VisionSettings
 
 __version__ = "0.1.0"
 
@@ -105,9 +114,11 @@ __all__ = [
     "Camera",
     "ConfigError",
     "Controller",
+    "ControllerFactory",
     "ControllerState",
     "Cuboid",
     "DEPTH_RULES",
+    "DEPTH_SOURCES",
     "DepthResult",
     "Detection",
     "DetectorConfig",
@@ -115,9 +126,12 @@ __all__ = [
     "FACE_PAIRS",
     "Gain",
     "History",
+    "INTERACTION_FORMS",
+    "LEGACY_RULES",
     "LossConfig",
     "PIGains",
     "PIState",
+    "Pose",
     "PoseSampling",
     "Rectangle",
     "RenderError",
@@ -133,9 +147,11 @@ __all__ = [
     "TuneConfig",
     "TuneError",
     "TwoTripletResult",
+    "UNIT_CAMERA",
     "VISP",
     "VisionDepthConfig",
     "VisionServoConfig",
+    "VisionSettings",
     "build_scenario",
     "camera_jacobian",
     "camera_to_mujoco",
@@ -145,6 +161,7 @@ __all__ = [
     "denormalize",
     "depth_from_face",
     "depth_from_triplet",
+    "depths_of",
     "detect_square",
     "episode_loss",
     "episode_metrics",
@@ -157,6 +174,7 @@ __all__ = [
     "gl_backend",
     "ibvs_controller",
     "in_view",
+    "interaction_estimate",
     "interaction_matrix",
     "interval_yerr",
     "joint_velocity",
@@ -165,6 +183,7 @@ __all__ = [
     "load_tune",
     "loss_and_grad",
     "make_arm",
+    "make_controller",
     "manipulability",
     "mujoco_to_camera",
     "newton_triplet",
@@ -200,5 +219,7 @@ __all__ = [
     "triplet_from_rays",
     "twist_mujoco_to_camera",
     "two_triplet_depths",
+    "visp_episode",
     "wilson_interval",
+    "world_to_camera",
 ]

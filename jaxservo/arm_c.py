@@ -5,7 +5,7 @@ Python, the cross-check of :func:`jaxservo.sim_arm.rollout` and the baseline of
 The physics is MuJoCo C's; the inner PI law is :func:`jaxservo.joint_control.pi_torque`
 on NumPy arrays; the camera Jacobian comes from ``mj_jac``. The vision update
 (image, depths, IBVS law, damped inverse) is jaxservo's own
-:func:`jaxservo.sim_arm.vision_step`, compiled once and called once per frame
+:func:`jaxservo.sim_arm.arm_vision_step` (the shared vision law), compiled once and called once per frame
 with the C kinematics, so that a difference between the two rollouts measures
 the physics (MJX against C), not two implementations of the controller.
 """
@@ -20,10 +20,11 @@ import numpy as np
 
 from jaxservo.arm import Arm
 from jaxservo.camera import rotation_mujoco_to_camera
+from jaxservo.geometry import Target
 from jaxservo.joint_control import PIGains, pi_init, pi_torque
-from jaxservo.sim_arm import ArmEpisode, ArmSettings, measure, vision_init, vision_step
-from jaxservo.sim_camera import Target
-from jaxservo.transforms import transform_points
+from jaxservo.sim_arm import ArmEpisode, ArmSettings, arm_vision_step
+from jaxservo.transforms import Pose
+from jaxservo.vision_law import measure, vision_init
 
 
 class CHistory(NamedTuple):
@@ -48,17 +49,17 @@ def c_controller(arm: Arm, target: Target, settings: ArmSettings) -> CController
     frame_dt = settings.steps_per_frame(arm.dt) * arm.dt
 
     def image(episode, R_mj, t_w_c, key):
-        p_w = transform_points(episode.R_w_o, episode.t_w_o, target.p_o)
-        return measure(arm, p_w, episode, rotation_mujoco_to_camera(R_mj), t_w_c, key)
+        p_w = Pose(episode.R_w_o, episode.t_w_o) @ target.p_o
+        return measure(arm.camera, p_w, Pose(rotation_mujoco_to_camera(R_mj), t_w_c), episode, key)
 
     def first(episode, R_mj, t_w_c, key):
-        uv, z, _ = image(episode, R_mj, t_w_c, key)
-        return vision_init(episode, settings, uv, z)
+        m = image(episode, R_mj, t_w_c, key)
+        return vision_init(episode, settings.vision, m.uv, m.z_true)
 
     def frame(episode, state, R_mj, t_w_c, J_c, key):
-        uv, z, _ = image(episode, R_mj, t_w_c, key)
-        qd_ref, v_c, *_, state = vision_step(episode, settings, state, uv, z, J_c, frame_dt)
-        return qd_ref, v_c, uv, state
+        m = image(episode, R_mj, t_w_c, key)
+        qd_ref, _, out, state = arm_vision_step(episode, settings, state, m.uv, m.z_true, J_c, frame_dt)
+        return qd_ref, out.v_c, m.uv, state
 
     return CController(jax.jit(first), jax.jit(frame))
 

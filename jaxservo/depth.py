@@ -430,20 +430,21 @@ def _check_triplet_args(where, d, z_prior, z0, visible):
     check_shape(where, "visible", visible, (3,))
 
 
-def triplet_from_rays(
-    m: Array,
-    d: Array,
-    *,
-    z_prior: Array | None = None,
-    method: str = "p3p",
-    z0: Array | None = None,
-    iterations: int | None = None,
-    visible: Array | None = None,
-) -> DepthResult:
-    """:func:`depth_from_triplet` on rays ``m`` (3, 3) instead of pixels."""
-    _check_triplet_args("triplet_from_rays", d, z_prior, z0, visible)
+#: The keywords of :func:`depth_from_triplet` and their defaults.
+TRIPLET_OPTIONS = {"z_prior": None, "method": "p3p", "z0": None, "iterations": None, "visible": None}
+
+
+def triplet_from_rays(m: Array, d: Array, **options) -> DepthResult:
+    """:func:`depth_from_triplet` on rays ``m`` (3, 3) instead of pixels, with the
+    same keywords (:data:`TRIPLET_OPTIONS`: ``z_prior``, ``method``, ``z0``,
+    ``iterations``, ``visible``). Raises ``TypeError`` for another keyword."""
+    unknown = sorted(set(options) - set(TRIPLET_OPTIONS))
+    if unknown:
+        raise TypeError(f"triplet_from_rays: unexpected keyword argument(s) {unknown}")
+    o = {**TRIPLET_OPTIONS, **options}
+    _check_triplet_args("triplet_from_rays", d, o["z_prior"], o["z0"], o["visible"])
     check_shape("triplet_from_rays", "m", m, (3, 3))
-    return _triplet_from_rays(m, d, z_prior, method, z0, iterations, visible)
+    return _triplet_from_rays(m, d, o["z_prior"], o["method"], o["z0"], o["iterations"], o["visible"])
 
 
 def _triplet_from_rays(m, d, z_prior, method, z0, iterations, visible) -> DepthResult:

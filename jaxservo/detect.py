@@ -146,12 +146,12 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
-def _signed_area(p: np.ndarray) -> float:
+def signed_area(p: np.ndarray) -> float:
     """Shoelace sum of a polygon (n, 2) in (u, v) pixels (v down)."""
     return 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
 
 
-def _candidates(grey: np.ndarray, cfg: DetectorConfig) -> tuple[list[np.ndarray], bool]:
+def quad_candidates(grey: np.ndarray, cfg: DetectorConfig) -> tuple[list[np.ndarray], bool]:
     """Convex quadrilaterals away from the border (cycle order, (4, 2) each), and
     whether a dark convex region of the minimum area touches the border (one
     that touches all four sides, such as an all-dark image, does not count)."""
@@ -310,7 +310,7 @@ def detect_square(
     dark convex region touches it, :data:`NO_CANDIDATE` when there is neither.
     """
     grey = _grey(image)
-    cands, cut = _candidates(grey, cfg)
+    cands, cut = quad_candidates(grey, cfg)
     if not cands:
         return _fail(PARTLY_OUTSIDE if cut else NO_CANDIDATE)
     grey_f = grey.astype(np.float32)
@@ -325,7 +325,7 @@ def detect_square(
         return _fail(f"{len(found)} candidate squares in the image")
     corners, rms, contrast = found[0]
     # the model's orientation: cycle 1 -> 2 -> 4 -> 3 has a negative shoelace sum (v down)
-    if _signed_area(corners) > 0:
+    if signed_area(corners) > 0:
         corners, rms = corners[::-1].copy(), rms[::-1].copy()
     first = None if cfg.marker_fraction is None else _marker_corner(grey_f, corners, cfg)
     if first is not None:

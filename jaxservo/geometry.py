@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxservo._checks import check_shape
+from jaxservo._checks import check_face_points, check_shape
 
 Array = jax.Array
 
@@ -145,3 +146,51 @@ def _pair_distances(where: str, points: Array, pairs) -> Array:
     sq = jnp.sum(diff * diff, axis=-1)
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)  # finite gradient at 0
+
+
+class Target(NamedTuple):
+    """The servoed face of a known object: its four vertices in the object frame
+    (paper label order) and the rectangle they form (for the depth solver).
+
+    ``p_o`` (4, 3) [m] lists vertices 1-4 in the paper's label order: 1 a
+    corner, 2 and 3 its neighbours, 4 opposite 1, so ``P4 = P2 + P3 - P1``
+    (docs/conventions.md); ``face`` has ``a = |P2 - P1|``, ``b = |P3 - P1|``.
+    Build it with :meth:`of_points`, :meth:`of_rectangle` or :meth:`of_cuboid`,
+    which check this (``ValueError`` otherwise, e.g. for vertices in a cyclic
+    order round the face, 3 and 4 swapped); the rollouts check it again when the
+    target is concrete (not traced). The plain constructor checks nothing (it
+    is also the pytree's, called with traced leaves).
+    """
+
+    p_o: Array  # (4, 3) [m]
+    face: Rectangle
+
+    @staticmethod
+    def of_points(p_o: Array, face: Rectangle | None = None) -> Target:
+        """A target from its four object-frame vertices ``p_o`` (4, 3) [m] in the
+        paper's label order, and the rectangle they form (default: the one of
+        sides ``|P2 - P1|``, ``|P3 - P1|``). Raises ``ValueError`` if ``p_o`` is
+        not a rectangle in that order, or does not match ``face``
+        (concrete values only; traced ones are not inspected)."""
+        check_face_points("Target.of_points", "p_o", p_o, face)
+        if face is None:
+            p = jnp.asarray(p_o)
+            face = Rectangle(jnp.linalg.norm(p[1] - p[0]), jnp.linalg.norm(p[2] - p[0]))
+        return Target(p_o, face)
+
+    @staticmethod
+    def of_rectangle(face: Rectangle) -> Target:
+        """A planar target: the rectangle itself, centred in its object frame."""
+        p_o = face.vertices()
+        check_face_points("Target.of_rectangle", "face.vertices()", p_o, face)
+        return Target(p_o, face)
+
+    @staticmethod
+    def of_cuboid(cuboid: Cuboid, face: int) -> Target:
+        """Face ``face`` (an int in [0, 6)) of a cuboid (vertices from
+        :meth:`Cuboid.face_vertices`)."""
+        if isinstance(face, bool) or not isinstance(face, int | np.integer) or not 0 <= face < 6:
+            raise ValueError(f"Target.of_cuboid: face must be an int in [0, 6), got {face!r}")
+        p_o, rect = cuboid.face_vertices(face), cuboid.face(face)
+        check_face_points("Target.of_cuboid", "cuboid.face_vertices(face)", p_o, rect)
+        return Target(p_o, rect)

@@ -12,7 +12,7 @@ Controllers follow optax: a :class:`Controller` is a NamedTuple of pure
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -22,8 +22,79 @@ from jaxservo._linalg import solve_small, svd_small
 
 Array = jax.Array
 
-#: Depth rules for the estimated interaction matrix, in index order.
-DEPTH_RULES = ("true", "current", "desired", "paper", "mean", "constant")
+#: The forms of the estimated interaction matrix ``L_hat`` (docs/model.md
+#: section 2), in index order. ``Z`` are the depths of the depth source,
+#: ``Z*`` the desired depths:
+#:
+#: - ``current``: ``L(s, Z)`` (ViSP's CURRENT when the source is ``true``);
+#: - ``desired``: ``L(s*, Z*)`` (ViSP's DESIRED; constant);
+#: - ``mean``: ``(L(s, Z) + L(s*, Z*)) / 2`` (ViSP's MEAN);
+#: - ``paper``: ``L(s, (Z* + Z) / 2)`` (the paper's rule);
+#: - ``constant``: ``L(s(0), Z(0))``, the first frame's ``current`` form, held.
+INTERACTION_FORMS = ("current", "desired", "mean", "paper", "constant")
+#: Where the depths ``Z`` of ``L_hat`` come from, in index order: ``true`` (the
+#: simulator's), ``estimated`` (the depth solver's, the desired depths where it
+#: is not valid), ``constant`` (one depth for every point).
+DEPTH_SOURCES = ("true", "estimated", "constant")
+#: The one-name depth rules of release 0.1 and the ``(interaction,
+#: depth_source)`` pair each stands for (docs/model.md section 2). Deprecated:
+#: they still work in configs (``depth_rule``) and the Python API (``rule=``)
+#: for one release.
+LEGACY_RULES = {
+    "true": ("current", "true"),
+    "current": ("current", "estimated"),
+    "desired": ("desired", "estimated"),
+    "paper": ("paper", "estimated"),
+    "mean": ("mean", "estimated"),
+    "constant": ("current", "constant"),
+}
+#: The legacy rule names, in their old index order (deprecated).
+DEPTH_RULES = tuple(LEGACY_RULES)
+
+
+def _name_index(kind: str, names: tuple[str, ...], value) -> Array:
+    if isinstance(value, str):
+        if value not in names:
+            raise ValueError(f"{kind} must be one of {names}, got {value!r}")
+        return jnp.asarray(names.index(value), jnp.int32)
+    return jnp.asarray(value, jnp.int32)
+
+
+def form_index(form: str | int | Array) -> Array:
+    """The index of an interaction form (a name of :data:`INTERACTION_FORMS`;
+    ints and arrays pass through)."""
+    return _name_index("interaction", INTERACTION_FORMS, form)
+
+
+def source_index(source: str | int | Array) -> Array:
+    """The index of a depth source (a name of :data:`DEPTH_SOURCES`; ints and
+    arrays pass through)."""
+    return _name_index("depth_source", DEPTH_SOURCES, source)
+
+
+def rule_pair(rule: str) -> tuple[str, str]:
+    """The ``(interaction, depth_source)`` pair of a legacy rule name (:data:`LEGACY_RULES`)."""
+    if rule not in LEGACY_RULES:
+        raise ValueError(f"depth rule must be one of {DEPTH_RULES}, got {rule!r}")
+    return LEGACY_RULES[rule]
+
+
+def rule_indices(rule: str | int | Array) -> tuple[Array, Array]:
+    """The ``(form, source)`` indices of a legacy rule, a name or an index into
+    :data:`DEPTH_RULES` (which may be traced)."""
+    if isinstance(rule, str):
+        form, source = rule_pair(rule)
+        return form_index(form), source_index(source)
+    pairs = [LEGACY_RULES[r] for r in DEPTH_RULES]
+    forms = jnp.asarray([INTERACTION_FORMS.index(f) for f, _ in pairs], jnp.int32)
+    sources = jnp.asarray([DEPTH_SOURCES.index(s) for _, s in pairs], jnp.int32)
+    i = jnp.asarray(rule, jnp.int32)
+    return forms[i], sources[i]
+
+
+def rule_index(rule: str | int | Array) -> Array:
+    """The index of a legacy rule name in :data:`DEPTH_RULES` (ints pass through; deprecated)."""
+    return _name_index("depth rule", DEPTH_RULES, rule)
 
 
 def interaction_matrix(xy: Array, Z: Array) -> Array:
@@ -46,13 +117,58 @@ def interaction_matrix(xy: Array, Z: Array) -> Array:
     return jnp.stack([row_x, row_y], axis=1).reshape(-1, 6)
 
 
-def rule_index(rule: str | int | Array) -> Array:
-    """The index of a depth rule name in :data:`DEPTH_RULES` (ints pass through)."""
-    if isinstance(rule, str):
-        if rule not in DEPTH_RULES:
-            raise ValueError(f"depth rule must be one of {DEPTH_RULES}, got {rule!r}")
-        return jnp.asarray(DEPTH_RULES.index(rule), jnp.int32)
-    return jnp.asarray(rule, jnp.int32)
+def depths_of(source: str | int | Array, *, z_true: Array, z_est: Array, z_const: Array | float) -> Array:
+    """The depths ``Z`` (n,) [m] of a depth source (:data:`DEPTH_SOURCES`; may be
+    traced): the simulator's ``z_true``, the estimate ``z_est``, or ``z_const``
+    for every point."""
+    dims = {}
+    check_shape("depths_of", "z_true", z_true, ("n",), dims)
+    check_shape("depths_of", "z_est", z_est, ("n",), dims)
+    i = source_index(source)
+    check_shape("depths_of", "source", i, ())
+    z_c = jnp.broadcast_to(jnp.asarray(z_const, z_true.dtype), z_true.shape)
+    return jnp.where(i == 0, z_true, jnp.where(i == 1, z_est, z_c))
+
+
+def interaction_estimate(
+    form: str | int | Array,
+    xy: Array,
+    xy_star: Array,
+    Z: Array,
+    z_star: Array,
+    L_first: Array | None = None,
+) -> Array:
+    """``L_hat`` (2n, 6) of an interaction form (:data:`INTERACTION_FORMS`) at the
+    features ``xy`` (n, 2), the desired ones ``xy_star`` (n, 2), the depths ``Z``
+    (n,) of the depth source and the desired depths ``z_star`` (n,) [m].
+
+    ``form`` may be traced (an index), so a batch can mix forms under ``vmap``.
+    ``L_first`` (2n, 6) is the ``constant`` form's matrix (the first frame's
+    ``L(s(0), Z(0))``; the simulators keep it); without it the ``constant`` form
+    is ``current``.
+    """
+    dims = {}
+    check_shape("interaction_estimate", "xy", xy, ("n", 2), dims)
+    check_shape("interaction_estimate", "xy_star", xy_star, ("n", 2), dims)
+    check_shape("interaction_estimate", "Z", Z, ("n",), dims)
+    check_shape("interaction_estimate", "z_star", z_star, ("n",), dims)
+    i = form_index(form)
+    check_shape("interaction_estimate", "form", i, ())
+    L_current = interaction_matrix(xy, Z)
+    L_desired = interaction_matrix(xy_star, z_star)
+    L_first = L_current if L_first is None else L_first
+    check_shape("interaction_estimate", "L_first", L_first, (2 * xy.shape[0], 6))
+    Ls = jnp.stack(
+        [
+            L_current,
+            L_desired,
+            0.5 * (L_current + L_desired),
+            interaction_matrix(xy, 0.5 * (z_star + Z)),
+            L_first,
+        ]
+    )
+    onehot = jnp.arange(len(INTERACTION_FORMS)) == i
+    return jnp.sum(jnp.where(onehot[:, None, None], Ls, 0.0), axis=0)
 
 
 def estimated_interaction(
@@ -65,39 +181,18 @@ def estimated_interaction(
     z_star: Array,
     z_const: Array | float,
 ) -> Array:
-    """``L_hat`` (2n, 6) under a depth rule; ``rule`` may be traced (an index), so a
-    batch can mix rules under ``vmap``.
-
-    - ``true``: ``L(s, Z)`` with the simulator's depths ``z_true``.
-    - ``current``: ``L(s, Z_est)``, the depth solver's estimate this frame.
-    - ``desired``: ``L(s*, Z*)`` (constant).
-    - ``paper``: ``L(s, (Z* + Z_est) / 2)``, the paper's rule.
-    - ``mean``: ViSP's ``(L(s, Z_est) + L(s*, Z*)) / 2``.
-    - ``constant``: ``L(s, z_const)``.
-
-    Shapes: ``xy``, ``xy_star`` (n, 2); ``z_true``, ``z_est``, ``z_star`` (n,);
-    ``rule`` and ``z_const`` ().
-    """
+    """``L_hat`` (2n, 6) under a legacy depth rule (:data:`LEGACY_RULES`; a name or
+    a traced index into :data:`DEPTH_RULES`): :func:`interaction_estimate` of
+    the rule's form at the depths of its source (:func:`depths_of`).
+    Deprecated: use those two."""
     dims = {}
     check_shape("estimated_interaction", "xy", xy, ("n", 2), dims)
-    check_shape("estimated_interaction", "xy_star", xy_star, ("n", 2), dims)
     for name, z in (("z_true", z_true), ("z_est", z_est), ("z_star", z_star)):
         check_shape("estimated_interaction", name, z, ("n",), dims)
     check_shape("estimated_interaction", "rule", rule, ())
-    L_current = interaction_matrix(xy, z_est)
-    L_desired = interaction_matrix(xy_star, z_star)
-    Ls = jnp.stack(
-        [
-            interaction_matrix(xy, z_true),
-            L_current,
-            L_desired,
-            interaction_matrix(xy, 0.5 * (z_star + z_est)),
-            0.5 * (L_current + L_desired),
-            interaction_matrix(xy, jnp.broadcast_to(jnp.asarray(z_const, xy.dtype), z_true.shape)),
-        ]
-    )
-    onehot = jnp.arange(len(DEPTH_RULES)) == rule_index(rule)
-    return jnp.sum(jnp.where(onehot[:, None, None], Ls, 0.0), axis=0)
+    form, source = rule_indices(rule)
+    Z = depths_of(source, z_true=z_true, z_est=z_est, z_const=z_const)
+    return interaction_estimate(form, xy, xy_star, Z, z_star)
 
 
 def pinv_apply(
@@ -181,11 +276,36 @@ class ControllerState(NamedTuple):
     v0: Array
 
 
-class Controller(NamedTuple):
-    """A pure controller: ``state = init(L_hat, e)``; ``v, state = step(L_hat, e, state, dt)``."""
+class ControllerInit(Protocol):
+    """``state = init(L_hat, e)``: the controller's state from the first frame's
+    ``L_hat`` (2n, 6) and error ``e`` (2n,)."""
 
-    init: callable
-    step: callable
+    def __call__(self, L_hat: Array, e: Array) -> Any: ...
+
+
+class ControllerStep(Protocol):
+    """``v_c, state = step(L_hat, e, state, dt)``: the camera twist (6,) [m/s,
+    rad/s] of this frame and the next state; ``dt`` [s] is the frame period."""
+
+    def __call__(self, L_hat: Array, e: Array, state: Any, dt: float) -> tuple[Array, Any]: ...
+
+
+class Controller(NamedTuple):
+    """A pure controller (the optax ``GradientTransformation`` shape): a pair of
+    functions with the state a pytree (a NamedTuple), so it ``jit``s, ``vmap``s
+    and ``scan``s."""
+
+    init: ControllerInit
+    step: ControllerStep
+
+
+class ControllerFactory(Protocol):
+    """The hook of :class:`jaxservo.VisionSettings`: builds a control law from
+    the episode's gain and continuity rate ``mu`` (None: no continuity term)
+    and the vision settings. It must be hashable (a module-level function): it
+    shapes the compiled program."""
+
+    def __call__(self, gain: Gain, settings: Any, mu: Array | None) -> Controller: ...
 
 
 def ibvs_controller(
@@ -224,3 +344,21 @@ def ibvs_controller(
         return v, ControllerState(state.t + dt, state.v0)
 
     return Controller(init, step)
+
+
+def make_controller(gain: Gain, settings, mu: Array | float | None = None) -> Controller:
+    """The control law of the vision settings ``settings``
+    (:class:`jaxservo.VisionSettings`) for the episode's ``gain`` and continuity
+    rate ``mu`` [1/s] (None: none): ``settings.controller(gain, settings, mu)``
+    (a :class:`ControllerFactory`), or by default :func:`ibvs_controller` with
+    the settings' ``rcond``, ``v_max``, ``w_max`` and ``pinv_method``."""
+    if settings.controller is not None:
+        return settings.controller(gain, settings, mu)
+    return ibvs_controller(
+        gain,
+        rcond=settings.rcond,
+        continuity_rate=mu,
+        v_max=settings.v_max,
+        w_max=settings.w_max,
+        pinv_method=settings.pinv_method,
+    )

@@ -149,12 +149,13 @@ def build_study_figures(df) -> dict:
 
     figs = {}
     styles = {True: "-", False: "--"}
+    df = df.assign(rule=df["interaction"].astype(str) + "/" + df["depth_source"].astype(str))
     valid = df[df["start_ok"].astype(bool)]
 
     fig = Figure(figsize=(6.4, 4.2))
     ax = fig.subplots()
-    g = _pooled_success(df, ["depth_rule", "rounding", "noise_px"])
-    for (rule, rnd), h in g.groupby(["depth_rule", "rounding"], sort=True):
+    g = _pooled_success(df, ["rule", "rounding", "noise_px"])
+    for (rule, rnd), h in g.groupby(["rule", "rounding"], sort=True):
         ax.errorbar(
             h["noise_px"],
             h["rate"],
@@ -220,7 +221,7 @@ def build_study_figures(df) -> dict:
     conv = valid[valid["converged"].astype(bool) & np.isfinite(valid["settling_time_s"])]
     t = conv["settling_time_s"].to_numpy(np.float64)
     bins = np.linspace(0, t.max() if t.size and t.max() > 0 else 1.0, 31)
-    for rule, h in conv.groupby("depth_rule", sort=True):
+    for rule, h in conv.groupby("rule", sort=True):
         ax.hist(h["settling_time_s"], bins=bins, histtype="step", lw=1.5, label=f"{rule} (n={len(h)})")
     ax.set(xlabel="settling time [s]", ylabel="converged episodes")
     ax.set_title("Settling-time distributions")
@@ -230,11 +231,11 @@ def build_study_figures(df) -> dict:
     return figs
 
 
-def study_figures(df, summary, out: Path) -> list[Path]:
+def study_figures(df, out: Path) -> list[Path]:
     """The plots of a study from its episode table ``df`` (pandas): success rate
-    against noise (one curve per depth rule, one line style per rounding), first-image
-    depth error against depth (one curve per noise level) and the settling-time
-    distributions per depth rule (``summary`` is not used). Returns the files written
+    against noise (one curve per rule ``interaction/depth_source``, one line
+    style per rounding), first-image depth error against depth (one curve per
+    noise level) and the settling-time distributions per rule. Returns the files written
     (:data:`STUDY_FIGURES`, in ``out``); see :func:`build_study_figures`."""
     out = Path(out)
     return [_save(fig, out / name) for name, fig in build_study_figures(df).items()]

@@ -15,7 +15,11 @@ DEFAULT_CACHE = "~/.cache/jaxservo/jax"
 
 
 def configure_jax(
-    dtype: str = "float64", host_devices: int | None = None, cache_dir: str | None = None
+    dtype: str = "float64",
+    host_devices: int | None = None,
+    cache_dir: str | None = None,
+    *,
+    min_compile_time_s: float = 0.5,
 ) -> None:
     """Set up JAX for jaxservo in this process.
 
@@ -25,7 +29,9 @@ def configure_jax(
       starts, so call this before the first computation;
     - ``jax_enable_x64`` for ``dtype == "float64"``;
     - the persistent compilation cache in ``cache_dir`` (default:
-      ``$JAXSERVO_JAX_CACHE`` or :data:`DEFAULT_CACHE`), for compiles over 0.5 s.
+      ``$JAXSERVO_JAX_CACHE`` or :data:`DEFAULT_CACHE`), for compiles over
+      ``min_compile_time_s`` seconds (a lower threshold caches more programs,
+      in more files: the tests use 0.2 s).
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_use_fusion_emitters" not in flags:
@@ -38,4 +44,4 @@ def configure_jax(
     jax.config.update("jax_enable_x64", dtype == "float64")
     cache = cache_dir or os.environ.get("JAXSERVO_JAX_CACHE", os.path.expanduser(DEFAULT_CACHE))
     jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)

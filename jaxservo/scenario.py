@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import math
 import time
+import warnings
 from collections.abc import Callable
 from typing import Literal, NamedTuple
 
@@ -25,11 +26,13 @@ import numpy as np
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
 from jaxservo.config import ConfigError, Note, Seed, require
-from jaxservo.ibvs import DEPTH_RULES, Gain, rule_index
+from jaxservo.geometry import Target
+from jaxservo.ibvs import DEPTH_RULES, DEPTH_SOURCES, INTERACTION_FORMS, LEGACY_RULES, Gain, rule_pair
 from jaxservo.joint_control import PIGains
 from jaxservo.sim_arm import ArmEpisode, ArmRollout, ArmSettings, rollout
-from jaxservo.sim_camera import Target
-from jaxservo.transforms import so3_exp, transform_points
+from jaxservo.sim_camera import Episode
+from jaxservo.transforms import Pose, so3_exp, world_to_camera
+from jaxservo.vision_law import LAW_FIELDS, VisionSettings
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,19 +69,26 @@ class RunConfig:
       duration: episode length [s].
       camera_rate: vision rate [Hz]; physics_dt: physics step [s].
       latency_frames: 0, or 1 for a one-frame vision latency.
-      depth_rule: one of :data:`jaxservo.DEPTH_RULES` (``paper``: the paper's).
+      interaction: the form of ``L_hat``, one of :data:`jaxservo.INTERACTION_FORMS`
+        (``paper``: the paper's ``L(s, (Z* + Z) / 2)``).
+      depth_source: the depths ``Z`` in it, one of :data:`jaxservo.DEPTH_SOURCES`
+        (``estimated``: the depth solver's).
+      depth_rule: deprecated (one release): a legacy rule name of
+        :data:`jaxservo.ibvs.LEGACY_RULES`, which sets ``interaction`` and
+        ``depth_source`` to its pair (docs/model.md section 2) and is then null.
       depth_method: ``paper`` (two triplets) or ``refine`` (least squares).
       rounding, noise_px: integer pixels; Gaussian pixel noise [px].
-      z_const: the ``constant`` rule's depth [m].
+      z_const: the ``constant`` depth source's depth [m].
       gain: the vision gain.
       kp, ki: PI gains of the six joints [N m s/rad], [N m/rad].
       v_max, w_max_deg: camera twist saturation [m/s], [deg/s].
-      continuity_rate: the continuity term's rate [1/s], or null.
+      continuity_rate: the continuity term's rate ``mu`` [1/s] (a per-episode
+        value, ``episode.mu``), or null.
       settle_px: settling band on the largest vertex pixel error [px].
       joint_limits: enforce joint limits as constraints (not differentiable)
         instead of flagging them.
-      compare_rules: also run the same episode under every depth rule (one
-        vmapped batch) and report each rule's settling.
+      compare_rules: also run the same episode under each rule of
+        :data:`COMPARED_RULES` (one vmapped batch) and report each one's settling.
       seed: PRNG seed of the pixel noise.
       dtype: float32 or float64.
     """
@@ -93,7 +103,9 @@ class RunConfig:
     camera_rate: float = 30.0
     physics_dt: float = 0.001
     latency_frames: int = 0
-    depth_rule: str = "paper"
+    interaction: Literal["current", "desired", "mean", "paper", "constant"] = "paper"
+    depth_source: Literal["true", "estimated", "constant"] = "estimated"
+    depth_rule: str | None = None
     depth_method: Literal["paper", "refine"] = "paper"
     rounding: bool = True
     noise_px: float = 0.0
@@ -110,8 +122,27 @@ class RunConfig:
     seed: Seed = 0
     dtype: Literal["float32", "float64"] = "float64"
 
+    def __post_init__(self):
+        if self.depth_rule in LEGACY_RULES:
+            form, source = rule_pair(self.depth_rule)
+            warnings.warn(
+                f"config field 'depth_rule: {self.depth_rule}' is deprecated: it means"
+                f" 'interaction: {form}' and 'depth_source: {source}'",
+                FutureWarning,
+                stacklevel=3,
+            )
+            object.__setattr__(self, "interaction", form)
+            object.__setattr__(self, "depth_source", source)
+            object.__setattr__(self, "depth_rule", None)
+
     def check(self, prefix: str = "") -> None:
         p = prefix
+        require(
+            self.depth_rule is None,
+            p + "depth_rule",
+            "null, or (deprecated) one of " + ", ".join(DEPTH_RULES),
+            self.depth_rule,
+        )
         require(
             0.05 <= self.desired_depth <= 1.0,
             p + "desired_depth",
@@ -127,12 +158,6 @@ class RunConfig:
             self.camera_rate,
         )
         require(self.latency_frames in (0, 1), p + "latency_frames", "0 or 1", self.latency_frames)
-        require(
-            self.depth_rule in DEPTH_RULES,
-            p + "depth_rule",
-            "one of " + ", ".join(DEPTH_RULES),
-            self.depth_rule,
-        )
         require(self.noise_px >= 0, p + "noise_px", "a noise level >= 0 px", self.noise_px)
         require(self.z_const > 0, p + "z_const", "a positive depth [m]", self.z_const)
         for name in ("kp", "ki"):
@@ -149,15 +174,20 @@ class RunConfig:
         require(self.settle_px > 0, p + "settle_px", "a positive band [px]", self.settle_px)
         self.gain.check(p + "gain.")
 
-    def settings(self) -> ArmSettings:
-        return ArmSettings(
-            camera_rate=self.camera_rate,
+    def vision(self, *, threshold: float = 0.0) -> VisionSettings:
+        """The vision law of this scenario (both simulators)."""
+        return VisionSettings(
+            rate=self.camera_rate,
+            threshold=threshold,
+            settle_px=self.settle_px,
             v_max=self.v_max,
             w_max=math.radians(self.w_max_deg),
-            continuity_rate=self.continuity_rate,
             depth_method=self.depth_method,
-            settle_px=self.settle_px,
         )
+
+    def settings(self) -> ArmSettings:
+        """The arm's loop settings of this scenario."""
+        return ArmSettings(vision=self.vision())
 
     def frame_period(self, dt: float | None = None) -> float:
         """The camera frame period [s]: whole physics steps of ``dt`` (default
@@ -186,15 +216,50 @@ class Scenario(NamedTuple):
     R_w_c_star: jax.Array  # desired camera pose
     t_w_c_star: jax.Array
 
+    @property
+    def T_w_c_star(self) -> Pose:
+        """The desired camera pose in the world."""
+        return Pose(self.R_w_c_star, self.t_w_c_star)
 
-def _image(camera: Camera, p_w, R_w_c, t_w_c, rounding: bool):
-    p_c = (p_w - t_w_c[None, :]) @ R_w_c
+    @property
+    def target_points_w(self) -> jax.Array:
+        """The target's vertices in the world (4, 3) [m]."""
+        return Pose(self.episode.R_w_o, self.episode.t_w_o) @ self.target.p_o
+
+
+def camera_episode(sc: Scenario, T_w_c: Pose) -> Episode:
+    """The free camera's episode of the scenario from the initial camera pose
+    ``T_w_c``: the scenario's target pose and vision-law fields
+    (:data:`jaxservo.vision_law.LAW_FIELDS`), the same in both simulators."""
+    ep = sc.episode
+    return Episode(
+        R_w_c=T_w_c.R,
+        t_w_c=T_w_c.t,
+        R_w_o=ep.R_w_o,
+        t_w_o=ep.t_w_o,
+        **{f: getattr(ep, f) for f in LAW_FIELDS},
+    )
+
+
+#: The rules ``compare_rules`` runs the scenario's episode under, labelled
+#: ``interaction/depth_source``: the six legacy rules' pairs.
+COMPARED_RULES = tuple(f"{f}/{s}" for f, s in LEGACY_RULES.values())
+
+
+def rule_label(interaction: str, depth_source: str) -> str:
+    """The label ``interaction/depth_source`` of a rule (tables, figures, summaries)."""
+    return f"{interaction}/{depth_source}"
+
+
+def _image(camera: Camera, p_w, T_w_c: Pose, rounding: bool):
+    p_c = world_to_camera(T_w_c, p_w)
     uv = project(camera, p_c)
     return (quantize(uv) if rounding else uv), p_c[:, 2], bool(jnp.all(in_view(camera, p_c)))
 
 
-#: Compiled once per process and arm structure, shared by every scenario built.
-_solve_ik = jax.jit(solve_ik, static_argnames=("iterations", "tol"))
+#: :func:`jaxservo.solve_ik` compiled once per process and arm structure, shared
+#: by every scenario built.
+solve_ik_compiled = jax.jit(solve_ik, static_argnames=("iterations", "tol"))
 
 
 @functools.partial(jax.jit, static_argnames=("frames", "settings"))
@@ -224,7 +289,7 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
     idx, p_o, face = target_face(cfg.target)
     p_o = f(p_o)
     R_w_o, t_w_o = arm.R_w_o[idx], arm.t_w_o[idx]
-    p_w = transform_points(R_w_o, t_w_o, p_o)
+    p_w = Pose(R_w_o, t_w_o) @ p_o
     R_s, t_s = look_at(
         t_w_o,
         R_w_o,
@@ -232,14 +297,14 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         f(np.deg2rad(cfg.desired_tilt_deg)),
         f(np.deg2rad(cfg.desired_roll_deg)),
     )
-    q_star, ok, err = _solve_ik(arm, R_s, t_s, f(HOME_Q))
+    q_star, ok, err = solve_ik_compiled(arm, R_s, t_s, f(HOME_Q))
     if not bool(ok):
         raise ConfigError(
             DESIRED_POSE_FIELDS,
             "a desired camera pose the arm reaches within its joint ranges",
             Note(f"an unreachable pose (inverse-kinematics residual {float(err):.2g})"),
         )
-    uv_star, z_star, visible = _image(arm.camera, p_w, R_s, t_s, cfg.rounding)
+    uv_star, z_star, visible = _image(arm.camera, p_w, Pose(R_s, t_s), cfg.rounding)
     if not visible:
         raise ConfigError(
             DESIRED_POSE_FIELDS,
@@ -248,14 +313,14 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         )
     R_off = so3_exp(f(np.deg2rad(cfg.initial_rotation_deg)))
     R_0, t_0 = R_s @ R_off, t_s + R_s @ f(cfg.initial_offset)
-    q0, ok, err = _solve_ik(arm, R_0, t_0, q_star)
+    q0, ok, err = solve_ik_compiled(arm, R_0, t_0, q_star)
     if not bool(ok):
         raise ConfigError(
             INITIAL_POSE_FIELDS,
             "an initial camera pose the arm reaches within its joint ranges",
             Note(f"an unreachable pose (inverse-kinematics residual {float(err):.2g})"),
         )
-    if not _image(arm.camera, p_w, R_0, t_0, False)[2]:
+    if not _image(arm.camera, p_w, Pose(R_0, t_0), False)[2]:
         raise ConfigError(
             INITIAL_POSE_FIELDS,
             "an initial pose from which the target's four vertices are in view",
@@ -267,7 +332,9 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         t_w_o=t_w_o,
         uv_star=uv_star,
         z_star=z_star,
-        rule=rule_index(cfg.depth_rule),
+        interaction=cfg.interaction,
+        depth_source=cfg.depth_source,
+        mu=None if cfg.continuity_rate is None else f(cfg.continuity_rate),
         gain=jax.tree.map(f, cfg.gain.gain()),
         pi=PIGains(f(cfg.kp), f(cfg.ki)),
         noise_px=f(cfg.noise_px),
@@ -292,15 +359,13 @@ def episodes_from(sc: Scenario, offsets: jax.Array, rotations: jax.Array):
     configuration). Returns ``(episodes, ok)``: ``ok`` (n,) says the pose was
     reached within the joint ranges and all four vertices are in view.
     """
-    arm, R_s, t_s = sc.arm, sc.R_w_c_star, sc.t_w_c_star
-    p_w = transform_points(sc.episode.R_w_o, sc.episode.t_w_o, sc.target.p_o)
+    arm, T_s = sc.arm, sc.T_w_c_star
+    p_w = sc.target_points_w
 
     def one(offset, rotation):
-        R_0 = R_s @ so3_exp(rotation)
-        t_0 = t_s + R_s @ offset
-        q0, ok, _ = solve_ik(arm, R_0, t_0, sc.q_star)
-        p_c = (p_w - t_0[None, :]) @ R_0
-        return q0, ok & jnp.all(in_view(arm.camera, p_c))
+        T_0 = T_s @ Pose(so3_exp(rotation), offset)
+        q0, ok, _ = solve_ik(arm, T_0.R, T_0.t, sc.q_star)
+        return q0, ok & jnp.all(in_view(arm.camera, world_to_camera(T_0, p_w)))
 
     q0, ok = jax.vmap(one)(offsets, rotations)
     n = offsets.shape[0]
@@ -318,7 +383,7 @@ def velocity_settling_time(t, v_ee, *, v_tol: float = 1e-3, w_tol: float = 1e-2)
     return float(t[idx[-1] + 1]) if idx.size else 0.0
 
 
-def summarize(r: ArmRollout, arm: Arm, frame_dt: float) -> dict:
+def summarize(r: ArmRollout, arm: Arm) -> dict:
     """The run's numbers (see ``summary.json``) from one episode's rollout (numpy)."""
     h = r.history
     rel = np.abs(h.z_est - h.z_true) / h.z_true
@@ -361,9 +426,14 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     settings = cfg.settings()
     frames = cfg.frames(sc.arm)
     n = settings.steps_per_frame(sc.arm.dt)
-    rules = DEPTH_RULES if cfg.compare_rules else (cfg.depth_rule,)
+    own = rule_label(cfg.interaction, cfg.depth_source)
+    rules = COMPARED_RULES + ((own,) if own not in COMPARED_RULES else ()) if cfg.compare_rules else (own,)
+    pairs = [r.split("/") for r in rules]
     eps = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(rules),) + jnp.shape(x)), sc.episode)
-    eps = eps._replace(rule=jnp.asarray([DEPTH_RULES.index(r) for r in rules], jnp.int32))
+    eps = eps._replace(
+        interaction=jnp.asarray([INTERACTION_FORMS.index(f) for f, _ in pairs], jnp.int32),
+        depth_source=jnp.asarray([DEPTH_SOURCES.index(s) for _, s in pairs], jnp.int32),
+    )
     key = jax.random.key(cfg.seed)
     keys = jax.vmap(lambda _: key)(jnp.arange(len(rules)))  # the same noise for every rule
     progress(f"compiling the rollout ({len(rules)} episode(s), {frames} frames x {n} physics steps)")
@@ -375,7 +445,7 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     t3 = time.perf_counter()
     progress(f"ran {len(rules) * frames * n} physics steps in {t3 - t2:.2f} s")
     pick = lambda i: jax.tree.map(lambda x: x[i], out)
-    main = pick(rules.index(cfg.depth_rule))
+    main = pick(rules.index(own))
     summary = {
         "scenario": {
             "camera_rate_effective_hz": 1.0 / (n * sc.arm.dt),
@@ -388,7 +458,7 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
             "uv_star_px": np.asarray(sc.episode.uv_star).tolist(),
             "z_star_m": np.asarray(sc.episode.z_star).tolist(),
         },
-        **summarize(main, sc.arm, n * sc.arm.dt),
+        **summarize(main, sc.arm),
         "paper_settling_time_s": 15.0,
         "timing_s": {"setup": t1 - t0, "compile": t2 - t1, "run": t3 - t2},
     }
@@ -396,7 +466,7 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
         summary["rules"] = {
             r: {
                 k: v
-                for k, v in summarize(pick(i), sc.arm, n * sc.arm.dt).items()
+                for k, v in summarize(pick(i), sc.arm).items()
                 if k
                 in (
                     "settled",
@@ -428,11 +498,11 @@ def format_summary(summary: dict) -> str:
     ]
     if "rules" in s:
         lines.append(
-            f"{'rule':10s} {'settled':>8s} {'t_settle [s]':>12s} {'t_rest [s]':>11s} {'final [px]':>10s}"
+            f"{'rule':18s} {'settled':>8s} {'t_settle [s]':>12s} {'t_rest [s]':>11s} {'final [px]':>10s}"
         )
         for r, v in s["rules"].items():
             lines.append(
-                f"{r:10s} {v['settled']!s:>8s} {v['settling_time_s']:12.2f} {v['velocity_settling_time_s']:11.2f}"
+                f"{r:18s} {v['settled']!s:>8s} {v['settling_time_s']:12.2f} {v['velocity_settling_time_s']:11.2f}"
                 f" {v['final_pixel_error_px']:10.2f}"
             )
     return "\n".join(lines)

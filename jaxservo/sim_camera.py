@@ -2,93 +2,57 @@
 ``vpSimulatorCamera``), rolled out with ``lax.scan``.
 
 The camera pose ``T_w_c`` is integrated with the exact SE(3) exponential of the
-commanded camera-frame twist: ``T_w_c <- T_w_c exp(v_c dt)``. Each step projects
-the target's four vertices, optionally rounds the pixels and adds noise,
-estimates the depths with :func:`jaxservo.depth_from_face`, builds ``L_hat``
-under a depth rule and computes the twist.
+commanded camera-frame twist: ``T_w_c <- T_w_c exp(v_c dt)``. Each step runs
+the vision law shared with the arm (:mod:`jaxservo.vision_law`): measure the
+target's vertices (rounding and noise optional), estimate the depths, build
+``L_hat`` and compute the twist.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxservo import vision_law as vl
 from jaxservo._checks import check_face_points, check_positive_int, check_shape
-from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
-from jaxservo.depth import depth_from_face
-from jaxservo.geometry import Cuboid, Rectangle
-from jaxservo.ibvs import Controller, Gain, estimated_interaction, ibvs_controller
-from jaxservo.transforms import se3_exp, transform_points
+from jaxservo.camera import Camera, project
+from jaxservo.geometry import Rectangle, Target
+from jaxservo.ibvs import Gain, constant_gain
+from jaxservo.transforms import Pose
+from jaxservo.vision_law import UNIT_CAMERA, VisionSettings
 
 Array = jax.Array
 
 
-class Target(NamedTuple):
-    """The servoed face of a known object: its four vertices in the object frame
-    (paper label order) and the rectangle they form (for the depth solver).
-
-    ``p_o`` (4, 3) [m] lists vertices 1-4 in the paper's label order: 1 a
-    corner, 2 and 3 its neighbours, 4 opposite 1, so ``P4 = P2 + P3 - P1``
-    (docs/conventions.md); ``face`` has ``a = |P2 - P1|``, ``b = |P3 - P1|``.
-    Build it with :meth:`of_points`, :meth:`of_rectangle` or :meth:`of_cuboid`,
-    which check this (``ValueError`` otherwise, e.g. for vertices in a cyclic
-    order round the face, 3 and 4 swapped); the rollouts check it again when the
-    target is concrete (not traced). The plain constructor checks nothing (it
-    is also the pytree's, called with traced leaves).
-    """
-
-    p_o: Array  # (4, 3) [m]
-    face: Rectangle
-
-    @staticmethod
-    def of_points(p_o: Array, face: Rectangle | None = None) -> Target:
-        """A target from its four object-frame vertices ``p_o`` (4, 3) [m] in the
-        paper's label order, and the rectangle they form (default: the one of
-        sides ``|P2 - P1|``, ``|P3 - P1|``). Raises ``ValueError`` if ``p_o`` is
-        not a rectangle in that order, or does not match ``face``
-        (concrete values only; traced ones are not inspected)."""
-        check_face_points("Target.of_points", "p_o", p_o, face)
-        if face is None:
-            p = jnp.asarray(p_o)
-            face = Rectangle(jnp.linalg.norm(p[1] - p[0]), jnp.linalg.norm(p[2] - p[0]))
-        return Target(p_o, face)
-
-    @staticmethod
-    def of_rectangle(face: Rectangle) -> Target:
-        """A planar target: the rectangle itself, centred in its object frame."""
-        p_o = face.vertices()
-        check_face_points("Target.of_rectangle", "face.vertices()", p_o, face)
-        return Target(p_o, face)
-
-    @staticmethod
-    def of_cuboid(cuboid: Cuboid, face: int) -> Target:
-        """Face ``face`` (an int in [0, 6)) of a cuboid (vertices from
-        :meth:`Cuboid.face_vertices`)."""
-        if isinstance(face, bool) or not isinstance(face, int | np.integer) or not 0 <= face < 6:
-            raise ValueError(f"Target.of_cuboid: face must be an int in [0, 6), got {face!r}")
-        p_o, rect = cuboid.face_vertices(face), cuboid.face(face)
-        check_face_points("Target.of_cuboid", "cuboid.face_vertices(face)", p_o, rect)
-        return Target(p_o, rect)
+_EpisodeFields = vl.episode_base(
+    "Episode",
+    ("R_w_c", "t_w_c", "R_w_o", "t_w_o", "uv_star", "z_star", "gain"),
+    ("camera_model", "face_model", "R_c_m", "t_c_m"),
+)
 
 
-class Episode(NamedTuple):
-    """One episode (a pytree; batch it with ``vmap``).
+class Episode(_EpisodeFields):
+    """One episode of the free camera (a pytree; batch it with ``vmap``). Build it
+    by keyword; ``interaction`` and ``depth_source`` are given by name and stored
+    as indices (so a batch can mix them).
 
     Attributes:
       R_w_c, t_w_c: initial camera pose in the world (3, 3), (3,) [m].
       R_w_o, t_w_o: target pose in the world.
-      uv_star: (4, 2) desired pixels of the vertices.
-      z_star: (4,) desired depths [m].
-      rule: () int, index into :data:`jaxservo.ibvs.DEPTH_RULES`.
-      gain: the vision gain.
-      noise_px: () Gaussian pixel noise [px].
-      rounding: () bool, round pixels to integers.
-      z_const: () depth of the ``constant`` rule [m].
-      latency: () bool or None: the controller acts on the previous step's image.
+      uv_star: (4, 2) desired pixels of the vertices; z_star: (4,) desired depths [m].
+      gain: the vision gain (:class:`jaxservo.Gain`).
+      interaction: the form of ``L_hat`` (:data:`jaxservo.INTERACTION_FORMS`,
+        default ``current``).
+      depth_source: the depths in ``L_hat`` (:data:`jaxservo.DEPTH_SOURCES`,
+        default ``true``: with ``current``, ViSP's CURRENT).
+      mu: the continuity term's rate [1/s] (None: no continuity term).
+      noise_px: Gaussian pixel noise [px] (default 0); rounding: round pixels to
+        integers (default False).
+      z_const: the ``constant`` depth source's depth [m] (None: the mean of ``z_star``).
+      latency: bool or None: the controller acts on the previous step's image.
       camera_model, face_model: the controller's intrinsics and face (None: the
         true ones), for model-error studies.
       R_c_m, t_c_m: None, or the controller's error in the hand-eye transform,
@@ -96,134 +60,106 @@ class Episode(NamedTuple):
         frame: the commanded twist is applied through it,
         ``v_true = Ad(R_c_m, t_c_m) v`` (a free-flying camera carried by an end
         effector whose hand-eye calibration is off by this transform).
+
+    ``rule=`` (a legacy rule name, :data:`jaxservo.ibvs.LEGACY_RULES`) still
+    works for one release and sets the pair (``DeprecationWarning``).
     """
 
-    R_w_c: Array
-    t_w_c: Array
-    R_w_o: Array
-    t_w_o: Array
-    uv_star: Array
-    z_star: Array
-    rule: Array
-    gain: Gain
-    noise_px: Array
-    rounding: Array
-    z_const: Array
-    latency: Array | None = None
-    camera_model: Camera | None = None
-    face_model: Rectangle | None = None
-    R_c_m: Array | None = None
-    t_c_m: Array | None = None
+    __slots__ = ()
+
+    def __new__(cls, *args, **kw):
+        return super().__new__(cls, **vl.episode_fields(cls._fields, args, kw))
 
 
-class History(NamedTuple):
-    """Per-step records (T leading), masked after convergence (``active``)."""
+_HISTORY_OWN = {
+    "R_w_c": "(T, 3, 3) camera pose at the measurement",
+    "t_w_c": "(T, 3) [m]",
+    "active": "(T,) bool, before convergence (the threshold stop)",
+}
 
-    uv: Array  # (T, 4, 2) measured pixels
-    error: Array  # (T,) squared feature error |e|^2 (normalized coordinates)
-    v: Array  # (T, 6) commanded twist (camera frame)
-    z_est: Array  # (T, 4) depth estimates [m]
-    z_true: Array  # (T, 4) true depths of the image the controller used [m]
-    z_valid: Array  # (T,) the depth solver's valid flag
-    R_w_c: Array  # (T, 3, 3)
-    t_w_c: Array  # (T, 3)
-    active: Array  # (T,) bool, before convergence
-    visible: Array  # (T,) bool, all four vertices inside the image
+
+class History(vl.history_base("History", _HISTORY_OWN)):
+    __slots__ = ()
+    __doc__ = vl.history_doc(
+        "Per-step records of the free camera (T = F steps leading), masked after"
+        " convergence (``active``); the shared fields mean the same as in"
+        " :class:`jaxservo.ArmHistory`.",
+        _HISTORY_OWN,
+    )
 
 
 class ServoSettings(NamedTuple):
     """Loop settings of :func:`rollout` (static: they shape the compiled program).
 
     Attributes:
-      dt: time step [s].
-      threshold: stop when the squared feature error ``sum(e^2)`` falls below it.
-      rcond: relative singular-value threshold of the pseudo-inverse.
-      v_max, w_max: twist saturation [m/s], [rad/s] (uniform scaling).
-      continuity_rate: ``mu`` of the continuity term, or None.
-      pinv_method: ``"svd"`` (ViSP's thresholded SVD) or ``"normal"`` (normal
-        equations, ~4x cheaper; see :func:`jaxservo.ibvs.pinv_apply`).
-      depth_method: :func:`jaxservo.depth_from_face` method for the estimated
-        depths: ``"paper"`` (the paper's two triplets, ~10x cheaper) or
-        ``"refine"`` (least squares over the six distances, more accurate).
+      vision: the vision law (:class:`jaxservo.VisionSettings`); the camera
+        steps at ``dt = 1 / vision.rate``. The default: 100 Hz, stop below
+        ``|e|^2 = 1e-10``, saturation at 1 m/s and 90 deg/s.
       remat: rematerialise each step in reverse-mode differentiation
         (``jax.checkpoint`` of the step): memory per episode is the carried
         state per step, for about one more forward pass. No effect on the values.
-      controller: ``None`` (:func:`jaxservo.ibvs_controller` with the settings
-        above), or a function ``(gain, settings) -> Controller`` building another
-        control law from the episode's gain (see ``docs/extending.md``). It must
-        be hashable (a module-level function): it shapes the compiled program.
     """
 
-    dt: float = 0.01
-    threshold: float = 1e-10
-    rcond: float = 1e-6
-    v_max: float = 1.0
-    w_max: float = float(jnp.pi / 2)
-    continuity_rate: float | None = None
-    pinv_method: str = "svd"
-    depth_method: str = "paper"
+    vision: VisionSettings = VisionSettings(rate=100.0, threshold=1e-10, v_max=1.0, w_max=float(jnp.pi / 2))
     remat: bool = False
-    controller: Callable | None = None
+
+    @property
+    def dt(self) -> float:
+        """The step [s], ``1 / vision.rate``."""
+        return 1.0 / self.vision.rate
 
 
 DEFAULT_SETTINGS = ServoSettings()
 
 
-def make_controller(gain: Gain, settings) -> Controller:
-    """The control law of ``settings`` (:class:`ServoSettings` or
-    :class:`jaxservo.ArmSettings`) for ``gain``: ``settings.controller(gain,
-    settings)``, or by default :func:`jaxservo.ibvs_controller` with the
-    settings' ``rcond``, ``continuity_rate``, ``v_max``, ``w_max`` and ``pinv_method``."""
-    if settings.controller is not None:
-        return settings.controller(gain, settings)
-    return ibvs_controller(
-        gain,
-        rcond=settings.rcond,
-        continuity_rate=settings.continuity_rate,
-        v_max=settings.v_max,
-        w_max=settings.w_max,
-        pinv_method=settings.pinv_method,
-    )
-
-
 #: ViSP-compatible settings, for comparing with ``vpSimulatorCamera`` + ``vpServo``
-#: (EYEINHAND_CAMERA, PSEUDO_INVERSE) iteration for iteration:
+#: (EYEINHAND_CAMERA, PSEUDO_INVERSE) iteration for iteration (docs/visp.md):
 #: - integration: ``wMc = wMc * vpExponentialMap::direct(v, dt)``, the exact SE(3)
 #:   exponential of the camera-frame twist, as :func:`rollout` does;
-#: - sampling time 40 ms (``vpRobotSimulator``'s default);
+#: - sampling time 40 ms (``vpRobotSimulator``'s default; 25 Hz);
 #: - saturation: ``vpRobot::saturateVelocities``, uniform scaling so that no
 #:   component exceeds 1 m/s or 90 deg/s (the limits ViSP's camera-simulator
 #:   examples set);
 #: - pseudo-inverse: ``vpMatrix::pseudoInverse`` drops singular values below 1e-6
 #:   times the largest;
 #: - stopping rule: the loop ends once ``task.getError().sumSquare()`` is below a
-#:   threshold (here 1e-10; set it to the one of the ViSP program compared with).
+#:   threshold (here 1e-10; set it to the one of the ViSP program compared with,
+#:   0 for a fixed number of iterations).
 #: jaxservo measures the features before the motion of each step, as a ViSP loop
 #: does (``getPosition``, project, ``computeControlLaw``, ``setVelocity``).
-VISP = ServoSettings(dt=0.04, threshold=1e-10, rcond=1e-6, v_max=1.0, w_max=float(jnp.pi / 2))
+VISP = ServoSettings(
+    VisionSettings(rate=25.0, threshold=1e-10, rcond=1e-6, v_max=1.0, w_max=float(jnp.pi / 2))
+)
 
 
 def check_episode(where: str, episode) -> None:
     """Trace-time shape checks of an :class:`Episode` (or
     :class:`jaxservo.ArmEpisode`): poses (3, 3) and (3,), ``uv_star`` (4, 2),
-    ``z_star`` (4,), ``rule`` (); the optional fields where given."""
+    ``z_star`` (4,), ``interaction`` and ``depth_source`` (); the optional fields where given."""
     for name in ("R_w_c", "R_w_o", "R_c_m", "R_f_c_model"):
         check_shape(where, f"episode.{name}", getattr(episode, name, None), (3, 3))
     for name in ("t_w_c", "t_w_o", "t_c_m", "t_f_c_model"):
         check_shape(where, f"episode.{name}", getattr(episode, name, None), (3,))
     check_shape(where, "episode.uv_star", episode.uv_star, (4, 2))
     check_shape(where, "episode.z_star", episode.z_star, (4,))
-    check_shape(where, "episode.rule", episode.rule, ())
+    check_shape(where, "episode.interaction", episode.interaction, ())
+    check_shape(where, "episode.depth_source", episode.depth_source, ())
 
 
 class Rollout(NamedTuple):
+    """A free-camera rollout; ``settled``, ``settling_time`` and
+    ``final_pixel_error`` mean the same as in :class:`jaxservo.ArmRollout`."""
+
     history: History
-    converged: Array  # () bool
+    final_pixel_error: Array  # () [px]
+    settled: Array  # () the final pixel error is inside the settling band (settings.vision.settle_px)
+    settling_time: Array  # () [s] from which the error stays in the band (inf if not settled)
+    converged: Array  # () bool, the threshold stop was reached (|e|^2 < settings.vision.threshold)
     converged_step: Array  # () int32, first step with |e|^2 < threshold (steps if never)
 
 
 def rollout(
-    camera: Camera,
+    camera: Camera | None,
     target: Target | Rectangle,
     episode: Episode,
     key: Array,
@@ -233,53 +169,33 @@ def rollout(
 ) -> Rollout:
     """Roll out one IBVS episode of ``steps`` steps of ``settings.dt`` seconds.
 
-    ``target`` is a :class:`Target` (e.g. a cuboid's face) or a :class:`Rectangle`
-    centred in its object frame; ``episode.R_w_o, t_w_o`` place its object frame.
+    ``target`` is a :class:`jaxservo.Target` (e.g. a cuboid's face) or a
+    :class:`jaxservo.Rectangle` centred in its object frame; ``episode.R_w_o,
+    t_w_o`` place its object frame. ``camera=None`` servos on normalized
+    coordinates (exact features, no pixels; ``uv_star`` are normalized
+    coordinates too, see :func:`visp_episode`).
 
     Stops (freezes the pose, zeroes the twist) from the first step whose squared
-    feature error is below ``settings.threshold``. Where the depth solver is not
-    valid, the desired depths are used.
+    feature error is below ``settings.vision.threshold``. Where the depth solver
+    is not valid, the desired depths are used.
 
     Raises ``ValueError`` (when traced) for an episode field of the wrong shape
     (:func:`check_episode`), a ``steps`` that is not a positive int, or a
     concrete target whose vertices are not a rectangle in label order
-    (:class:`Target`).
+    (:class:`jaxservo.Target`).
     """
     check_positive_int("rollout_camera", "steps", steps)
     check_episode("rollout_camera", episode)
-    dt, threshold = settings.dt, settings.threshold
-    ctrl = make_controller(episode.gain, settings)
+    dt, law = settings.dt, settings.vision
     if isinstance(target, Rectangle):
         target = Target.of_rectangle(target)
     check_face_points("rollout_camera", "target.p_o", target.p_o, target.face)
-    p_o, face = target.p_o, target.face
-    cam_m = camera if episode.camera_model is None else episode.camera_model
-    face_m = face if episode.face_model is None else episode.face_model
-    xy_star = normalize(cam_m, episode.uv_star)
-    p_w = transform_points(episode.R_w_o, episode.t_w_o, p_o)  # the target does not move
-
-    def image(R_w_c, t_w_c, k):
-        p_c = (p_w - t_w_c[None, :]) @ R_w_c  # R_c_w = R_w_c^T
-        uv = project(camera, p_c)
-        uv = jnp.where(episode.rounding, quantize(uv), uv)
-        uv = pixel_noise(k, uv, episode.noise_px)
-        return uv, p_c[:, 2], jnp.all(in_view(camera, p_c))
-
-    def law(uv, z_true):
-        est = depth_from_face(cam_m, uv, face_m, method=settings.depth_method)
-        z_est = jnp.where(est.valid, est.z, episode.z_star)
-        xy = normalize(cam_m, uv)
-        e = (xy - xy_star).reshape(-1)
-        L_hat = estimated_interaction(
-            episode.rule,
-            xy,
-            xy_star,
-            z_true=z_true,
-            z_est=z_est,
-            z_star=episode.z_star,
-            z_const=episode.z_const,
-        )
-        return e, L_hat, z_est, est.valid
+    true_cam = UNIT_CAMERA if camera is None else camera
+    episode = episode._replace(
+        camera_model=true_cam if episode.camera_model is None else episode.camera_model,
+        face_model=target.face if episode.face_model is None else episode.face_model,
+    )
+    p_w = Pose(episode.R_w_o, episode.t_w_o) @ target.p_o  # the target does not move
 
     def applied(v):
         if episode.R_c_m is None:
@@ -289,31 +205,74 @@ def rollout(
         return jnp.concatenate([R @ v[:3] + jnp.cross(t, w), w])
 
     keys = jax.random.split(key, steps)
-    # The controller starts from the first step's own measurement (same noise key),
-    # so that with the continuity term the first twist is exactly zero.
-    uv0, z0, _ = image(episode.R_w_c, episode.t_w_c, keys[0])
-    e0, L0, *_ = law(uv0, z0)
-    state0 = ctrl.init(L0, e0)
-    latency = jnp.zeros((), bool) if episode.latency is None else episode.latency
+    # The law starts from the first step's own measurement (same noise key), so
+    # that with the continuity term the first twist is exactly zero.
+    T0 = Pose(episode.R_w_c, episode.t_w_c)
+    m0 = vl.measure(camera, p_w, T0, episode, keys[0])
+    state0 = vl.vision_init(episode, law, m0.uv, m0.z_true)
 
-    def body(carry, k):
-        R_w_c, t_w_c, state, done, uv_prev, z_prev = carry
-        uv, z_true, visible = image(R_w_c, t_w_c, k)
-        uv_used = jnp.where(latency, uv_prev, uv)
-        z_used = jnp.where(latency, z_prev, z_true)
-        e_now = (normalize(cam_m, uv) - xy_star).reshape(-1)
-        e, L_hat, z_est, z_valid = law(uv_used, z_used)
-        err = jnp.sum(e_now * e_now)
-        done = done | (err < threshold)
-        v, state = ctrl.step(L_hat, e, state, dt)
-        v = jnp.where(done, jnp.zeros_like(v), v)
-        dR, dt_ = se3_exp(applied(v) * dt)
-        R_new, t_new = R_w_c @ dR, t_w_c + R_w_c @ dt_
-        rec = History(uv, err, v, z_est, z_used, z_valid, R_w_c, t_w_c, ~done, visible)
-        return (R_new, t_new, state, done, uv, z_true), rec
+    def body(carry, xs):
+        T_w_c, state = carry
+        k, i = xs
+        m = vl.measure(camera, p_w, T_w_c, episode, k)
+        out, state = vl.vision_step(episode, law, state, m.uv, m.z_true, dt)
+        rec = History(
+            **vl.frame_record(i * dt, m, out, episode.uv_star),
+            R_w_c=T_w_c.R,
+            t_w_c=T_w_c.t,
+            active=~state.done,
+        )
+        return (T_w_c @ Pose.exp(applied(out.v_c) * dt), state), rec
 
-    init = (episode.R_w_c, episode.t_w_c, state0, jnp.zeros((), bool), uv0, z0)
     step = jax.checkpoint(body, prevent_cse=False) if settings.remat else body
-    (_, _, _, done, _, _), hist = jax.lax.scan(step, init, keys)
-    first = jnp.where(done, jnp.sum(hist.active.astype(jnp.int32)), steps)
-    return Rollout(hist, done, first)
+    (_, state), hist = jax.lax.scan(step, (T0, state0), (keys, jnp.arange(steps)))
+    first = jnp.where(state.done, jnp.sum(hist.active.astype(jnp.int32)), steps)
+    settled, t_settle = vl.settling(hist.pixel_error, law.settle_px, dt)
+    return Rollout(hist, hist.pixel_error[-1], settled, t_settle, state.done, first)
+
+
+def visp_episode(
+    cMo: Array,
+    cdMo: Array,
+    oP: Array,
+    lam: float | Gain,
+    *,
+    camera: Camera | None = None,
+    interaction: str = "current",
+    depth_source: str = "true",
+) -> tuple[Target, Episode]:
+    """ViSP's quantities -> the target and the free-camera episode (docs/visp.md).
+
+    ``cMo``, ``cdMo`` (4, 4): the object's pose in the initial and the desired
+    camera frame (``vpHomogeneousMatrix``); ``oP`` (4, 3) [m]: the object points
+    in ViSP's order round the face (``vpPoint::setWorldCoordinates``; the
+    rollout lists them in label order 0, 1, 3, 2); ``lam``: the gain
+    (``vpServo::setLambda``: a constant, or a :class:`jaxservo.Gain` for
+    ``vpAdaptiveGain``). The world frame is the initial camera frame (ViSP's
+    ``wMc`` starts at the identity, ``wMo = cMo``). The desired features and
+    depths are those of ``cdMo``: normalized coordinates with ``camera=None``
+    (ViSP's ``vpFeaturePoint``; roll out with ``camera=None`` too), pixels
+    otherwise. ``interaction`` / ``depth_source`` default to ViSP's CURRENT.
+    """
+    oP = np.asarray(oP, np.float64)
+    if oP.shape != (4, 3):
+        raise ValueError(f"visp_episode: oP must have shape (4, 3), got {oP.shape}")
+    p_o = oP[[0, 1, 3, 2]]
+    target = Target.of_points(jnp.asarray(p_o))
+    T_c_o, T_cd_o = Pose.from_matrix(cMo), Pose.from_matrix(cdMo)
+    p_cd = T_cd_o @ target.p_o
+    uv_star = project(UNIT_CAMERA if camera is None else camera, p_cd)
+    gain = lam if isinstance(lam, Gain) else constant_gain(float(lam))
+    dtype = target.p_o.dtype
+    episode = Episode(
+        R_w_c=jnp.eye(3, dtype=dtype),
+        t_w_c=jnp.zeros(3, dtype),
+        R_w_o=T_c_o.R,
+        t_w_o=T_c_o.t,
+        uv_star=uv_star,
+        z_star=p_cd[:, 2],
+        gain=gain,
+        interaction=interaction,
+        depth_source=depth_source,
+    )
+    return target, episode

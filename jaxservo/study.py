@@ -23,28 +23,39 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from typing import Literal, NamedTuple
+import warnings
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxservo.arm import solve_ik
-from jaxservo.camera import in_view, project
+from jaxservo.camera import in_view
 from jaxservo.config import Label, Seed, require
 from jaxservo.geometry import Rectangle
-from jaxservo.ibvs import DEPTH_RULES, Gain
-from jaxservo.scenario import GainConfig, RunConfig, Scenario
+from jaxservo.ibvs import DEPTH_RULES, DEPTH_SOURCES, INTERACTION_FORMS, Gain, rule_pair
+from jaxservo.scenario import GainConfig, RunConfig, Scenario, camera_episode
 from jaxservo.sim_arm import rollout as arm_rollout
-from jaxservo.sim_arm import settling
-from jaxservo.sim_camera import Episode, ServoSettings
+from jaxservo.sim_camera import ServoSettings
 from jaxservo.sim_camera import rollout as camera_rollout
-from jaxservo.transforms import so3_exp, transform_points
+from jaxservo.transforms import Pose, so3_exp, world_to_camera
+from jaxservo.vision_law import settling
 
 Array = jax.Array
 
 #: RunConfig fields that a study varies as factors (set them in the study, not in ``scenario``).
-FACTOR_FIELDS = ("rounding", "noise_px", "depth_rule", "gain", "latency_frames", "seed")
+FACTOR_FIELDS = (
+    "rounding",
+    "noise_px",
+    "interaction",
+    "depth_source",
+    "depth_rule",
+    "gain",
+    "latency_frames",
+    "seed",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +91,78 @@ class PoseSampling:
         require(1 <= self.attempts <= 32, prefix + "attempts", "an integer in [1, 32]", self.attempts)
 
 
+def _level(ok: Callable[[Any], bool], expected: str) -> Callable[[Any, str], None]:
+    """A level check: ``require(ok(level), field, expected, level)``."""
+    return lambda level, field: require(ok(level), field, expected, level)
+
+
+def _gain_check(g: GainConfig, field: str) -> None:
+    g.check(field + ".")
+
+
+class Factor(NamedTuple):
+    """One study factor: the :class:`StudyConfig` field that lists its levels, the
+    check of one level, and the condition columns a level sets. Its effect on
+    the episode is in :func:`condition_fields` (by column name)."""
+
+    name: str
+    check: Callable[[Any, str], None]  # (level, field name) -> None, or ConfigError
+    columns: Callable[[Any], dict]  # level -> {column: plain value}
+    optional: bool = False  # the field may be null (no levels, no columns)
+
+
+def _names(names: tuple[str, ...]) -> Callable[[Any, str], None]:
+    return _level(lambda x: x in names, "one of " + ", ".join(names))
+
+
+#: The study factors in condition order (the last varies fastest). Adding a
+#: factor: one entry here (a field of :class:`StudyConfig` of the same name),
+#: its columns' effect on the episode in :func:`condition_fields`, and, for a
+#: column that is a name, its vocabulary in :data:`COLUMN_NAMES`.
+FACTORS = (
+    Factor("rounding", _level(lambda x: isinstance(x, bool), "true or false"), lambda x: {"rounding": x}),
+    Factor("noise_px", _level(lambda x: x >= 0, "a noise level >= 0 px"), lambda x: {"noise_px": x}),
+    Factor("interaction", _names(INTERACTION_FORMS), lambda x: {"interaction": x}),
+    Factor("depth_source", _names(DEPTH_SOURCES), lambda x: {"depth_source": x}),
+    Factor(
+        "depth_rule",
+        _names(DEPTH_RULES),
+        lambda x: {} if x is None else dict(zip(("interaction", "depth_source"), rule_pair(x), strict=True)),
+        optional=True,
+    ),
+    Factor(
+        "gain",
+        _gain_check,
+        lambda g: {"gain_l0": g.l0, "gain_linf": g.linf, "gain_l0_slope": g.l0_slope},
+    ),
+    Factor("latency_frames", _level(lambda x: x in (0, 1), "0 or 1"), lambda x: {"latency_frames": x}),
+    Factor(
+        "focal_error",
+        _level(lambda x: -0.5 < x < 0.5, "a relative error in (-0.5, 0.5)"),
+        lambda x: {"focal_error": x},
+    ),
+    Factor(
+        "side_error",
+        _level(lambda x: -0.5 < x < 0.5, "a relative error in (-0.5, 0.5)"),
+        lambda x: {"side_error": x},
+    ),
+    Factor(
+        "hand_eye_mm",
+        _level(lambda x: 0 <= x <= 100, "an error in [0, 100] mm"),
+        lambda x: {"hand_eye_mm": x},
+    ),
+    Factor(
+        "hand_eye_deg",
+        _level(lambda x: 0 <= x <= 45, "an error in [0, 45] deg"),
+        lambda x: {"hand_eye_deg": x},
+    ),
+)
+
+#: Condition columns whose values are names, and their vocabulary (the
+#: condition arrays hold their indices).
+COLUMN_NAMES = {"interaction": INTERACTION_FORMS, "depth_source": DEPTH_SOURCES}
+
+
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
     """A Monte Carlo study (``configs/sensitivity.yaml``). Saved with its results.
@@ -92,7 +175,13 @@ class StudyConfig:
         the study's lists instead.
       episodes_per_condition: initial poses per condition.
       poses: how the initial poses are sampled.
-      rounding, noise_px, depth_rule, gain, latency_frames: factor levels.
+      rounding, noise_px, interaction, depth_source, gain, latency_frames:
+        factor levels (:data:`FACTORS`); ``interaction`` x ``depth_source``
+        separates the form of ``L_hat`` from the depth error.
+      depth_rule: deprecated (one release): null, or a list of legacy rule names
+        (:data:`jaxservo.ibvs.LEGACY_RULES`), one factor whose levels are their
+        ``(interaction, depth_source)`` pairs (then leave ``interaction`` and
+        ``depth_source`` at their defaults).
       focal_error: relative error of the controller's focal lengths (0.01: 1 % long).
       side_error: relative error of the controller's face sides.
       hand_eye_mm, hand_eye_deg: size of the hand-eye error (translation [mm],
@@ -108,7 +197,9 @@ class StudyConfig:
     poses: PoseSampling = PoseSampling()
     rounding: tuple[bool, ...] = (True,)
     noise_px: tuple[float, ...] = (0.0,)
-    depth_rule: tuple[str, ...] = ("paper",)
+    interaction: tuple[str, ...] = ("paper",)
+    depth_source: tuple[str, ...] = ("estimated",)
+    depth_rule: tuple[str, ...] | None = None
     gain: tuple[GainConfig, ...] = (GainConfig(),)
     latency_frames: tuple[int, ...] = (0,)
     focal_error: tuple[float, ...] = (0.0,)
@@ -117,6 +208,15 @@ class StudyConfig:
     hand_eye_deg: tuple[float, ...] = (0.0,)
     chunk_size: int = 256
     seed: Seed = 0
+
+    def __post_init__(self):
+        if self.depth_rule is not None:
+            warnings.warn(
+                "study field 'depth_rule' is deprecated: list 'interaction' and 'depth_source' levels"
+                " (docs/model.md section 2 maps each old name to its pair)",
+                FutureWarning,
+                stacklevel=3,
+            )
 
     def check(self, prefix: str = "") -> None:
         p = prefix
@@ -135,67 +235,35 @@ class StudyConfig:
             self.episodes_per_condition,
         )
         require(1 <= self.chunk_size <= 65536, p + "chunk_size", "an integer in [1, 65536]", self.chunk_size)
-        for f in (
-            "rounding",
-            "noise_px",
-            "depth_rule",
-            "gain",
-            "latency_frames",
-            "focal_error",
-            "side_error",
-            "hand_eye_mm",
-            "hand_eye_deg",
-        ):
-            require(len(getattr(self, f)) >= 1, p + f, "a non-empty list of levels", getattr(self, f))
-        for i, x in enumerate(self.noise_px):
-            require(x >= 0, f"{p}noise_px[{i}]", "a noise level >= 0 px", x)
-        for i, r in enumerate(self.depth_rule):
-            require(r in DEPTH_RULES, f"{p}depth_rule[{i}]", "one of " + ", ".join(DEPTH_RULES), r)
-        for i, x in enumerate(self.latency_frames):
-            require(x in (0, 1), f"{p}latency_frames[{i}]", "0 or 1", x)
-        for f in ("focal_error", "side_error"):
-            for i, x in enumerate(getattr(self, f)):
-                require(-0.5 < x < 0.5, f"{p}{f}[{i}]", "a relative error in (-0.5, 0.5)", x)
-        for i, x in enumerate(self.hand_eye_mm):
-            require(0 <= x <= 100, f"{p}hand_eye_mm[{i}]", "an error in [0, 100] mm", x)
-        for i, x in enumerate(self.hand_eye_deg):
-            require(0 <= x <= 45, f"{p}hand_eye_deg[{i}]", "an error in [0, 45] deg", x)
-        for i, g in enumerate(self.gain):
-            g.check(f"{p}gain[{i}].")
+        for factor in FACTORS:
+            levels = getattr(self, factor.name)
+            if levels is None and factor.optional:
+                continue
+            require(len(levels) >= 1, p + factor.name, "a non-empty list of levels", levels)
+            for i, level in enumerate(levels):
+                factor.check(level, f"{p}{factor.name}[{i}]")
+        if self.depth_rule is not None:
+            for f in ("interaction", "depth_source"):
+                require(
+                    getattr(self, f) == getattr(StudyConfig, f),
+                    p + f,
+                    "its default when the deprecated 'depth_rule' is given (give one or the other)",
+                    getattr(self, f),
+                )
         self.scenario.check(p + "scenario.")
         self.poses.check(p + "poses.")
 
     @property
     def conditions(self) -> list[dict]:
-        """The conditions in order (the last factor varies fastest), as plain dicts."""
-        levels = [
-            self.rounding,
-            self.noise_px,
-            self.depth_rule,
-            self.gain,
-            self.latency_frames,
-            self.focal_error,
-            self.side_error,
-            self.hand_eye_mm,
-            self.hand_eye_deg,
-        ]
+        """The conditions in order (the last factor varies fastest), as plain dicts
+        of the condition columns (:data:`CONDITION_COLUMNS`)."""
+        levels = [getattr(self, f.name) or (None,) for f in FACTORS]
         out = []
-        for r, n, d, g, lat, fe, se, hm, hd in itertools.product(*levels):
-            out.append(
-                dict(
-                    rounding=r,
-                    noise_px=n,
-                    depth_rule=d,
-                    gain_l0=g.l0,
-                    gain_linf=g.linf,
-                    gain_l0_slope=g.l0_slope,
-                    latency_frames=lat,
-                    focal_error=fe,
-                    side_error=se,
-                    hand_eye_mm=hm,
-                    hand_eye_deg=hd,
-                )
-            )
+        for combo in itertools.product(*levels):
+            row = {}
+            for factor, level in zip(FACTORS, combo, strict=True):
+                row.update(factor.columns(level))
+            out.append(row)
         return out
 
     @property
@@ -207,34 +275,39 @@ class StudyConfig:
 CONDITION_COLUMNS = tuple(StudyConfig().conditions[0])
 
 
-class Conditions(NamedTuple):
-    """The condition grid as arrays (C leading), indexed by the condition id."""
+def condition_arrays(cfg: StudyConfig, dtype) -> dict[str, Array]:
+    """The condition grid as arrays (C leading), one per condition column: names
+    as int32 indices (:data:`COLUMN_NAMES`), booleans as bool, numbers in ``dtype``."""
+    rows = cfg.conditions
+    out = {}
+    for col in CONDITION_COLUMNS:
+        vals = [r[col] for r in rows]
+        if col in COLUMN_NAMES:
+            out[col] = jnp.asarray([COLUMN_NAMES[col].index(v) for v in vals], jnp.int32)
+        elif isinstance(vals[0], bool):
+            out[col] = jnp.asarray(vals, bool)
+        else:
+            out[col] = jnp.asarray(np.asarray(vals, np.float64), dtype)
+    return out
 
-    rounding: Array
-    noise_px: Array
-    rule: Array
-    gain: Gain
-    latency: Array
-    focal_error: Array
-    side_error: Array
-    hand_eye_m: Array
-    hand_eye_rad: Array
 
-
-def condition_arrays(cfg: StudyConfig, dtype) -> Conditions:
-    c = cfg.conditions
-    col = lambda k: np.asarray([x[k] for x in c])
-    f = lambda x: jnp.asarray(x, dtype)
-    return Conditions(
-        rounding=jnp.asarray(col("rounding"), bool),
-        noise_px=f(col("noise_px")),
-        rule=jnp.asarray([DEPTH_RULES.index(x["depth_rule"]) for x in c], jnp.int32),
-        gain=Gain(f(col("gain_l0")), f(col("gain_linf")), f(col("gain_l0_slope"))),
-        latency=jnp.asarray(col("latency_frames") == 1),
-        focal_error=f(col("focal_error")),
-        side_error=f(col("side_error")),
-        hand_eye_m=f(col("hand_eye_mm") / 1000.0),
-        hand_eye_rad=f(np.deg2rad(col("hand_eye_deg"))),
+def condition_fields(sc: Scenario, conds: dict[str, Array], c: Array) -> dict:
+    """The effect of condition ``c``'s factors on the episode: the vision-law
+    fields (:data:`jaxservo.vision_law.LAW_FIELDS`) they set, by keyword."""
+    at = {k: v[c] for k, v in conds.items()}
+    cam = sc.arm.camera
+    scale = 1.0 + at["focal_error"]
+    face = sc.target.face
+    side = 1.0 + at["side_error"]
+    return dict(
+        rounding=at["rounding"],
+        noise_px=at["noise_px"],
+        interaction=at["interaction"],
+        depth_source=at["depth_source"],
+        gain=Gain(at["gain_l0"], at["gain_linf"], at["gain_l0_slope"]),
+        latency=at["latency_frames"] > 0.5,
+        camera_model=dataclasses.replace(cam, fx=cam.fx * scale, fy=cam.fy * scale),
+        face_model=Rectangle(face.a * side, face.b * side),
     )
 
 
@@ -278,9 +351,7 @@ class EpisodeDraw(NamedTuple):
     noise_key: Array
 
 
-def draw_episode(
-    cfg: StudyConfig, sc: Scenario, conds: Conditions, index: Array, *, arm: bool
-) -> EpisodeDraw:
+def draw_episode(cfg: StudyConfig, sc: Scenario, conds: dict, index: Array, *, arm: bool) -> EpisodeDraw:
     """The condition, initial pose and random draws of episode ``index`` (pure)."""
     dtype = sc.arm.q_min.dtype
     E = cfg.episodes_per_condition
@@ -288,9 +359,19 @@ def draw_episode(
     key = jax.random.fold_in(jax.random.key(cfg.seed), j)
     k_pose, k_dir_t, k_dir_r, k_noise = jax.random.split(key, 4)
     offset, R_off, q0, ok = initial_pose(sc, k_pose, cfg.poses, arm=arm)
-    R_err = so3_exp(conds.hand_eye_rad[c] * _unit(k_dir_r, dtype))
-    t_err = conds.hand_eye_m[c] * _unit(k_dir_t, dtype)
-    return EpisodeDraw(c.astype(jnp.int32), j.astype(jnp.int32), offset, R_off, q0, ok, R_err, t_err, k_noise)
+    R_err = so3_exp(jnp.deg2rad(conds["hand_eye_deg"][c]) * _unit(k_dir_r, dtype))
+    t_err = conds["hand_eye_mm"][c] / 1000.0 * _unit(k_dir_t, dtype)
+    return EpisodeDraw(
+        condition=c.astype(jnp.int32),
+        pose=j.astype(jnp.int32),
+        offset=offset,
+        R_off=R_off,
+        q0=q0,
+        start_ok=ok,
+        R_err=R_err,
+        t_err=t_err,
+        noise_key=k_noise,
+    )
 
 
 def initial_pose(sc: Scenario, key: Array, poses: PoseSampling, *, arm: bool):
@@ -300,15 +381,13 @@ def initial_pose(sc: Scenario, key: Array, poses: PoseSampling, *, arm: bool):
     ok)`` relative to the desired camera (``q0`` is the desired configuration
     without ``arm``); ``ok`` is False when no candidate qualifies."""
     offsets, R_offs = sample_offsets(key, poses, sc.arm.q_min.dtype)
-    R_s, t_s = sc.R_w_c_star, sc.t_w_c_star
-    p_w = transform_points(sc.episode.R_w_o, sc.episode.t_w_o, sc.target.p_o)
+    p_w = sc.target_points_w
 
     def candidate(offset, R_off):
-        R_0, t_0 = R_s @ R_off, t_s + R_s @ offset
-        p_c = (p_w - t_0[None, :]) @ R_0
-        ok = jnp.all(in_view(sc.arm.camera, p_c))
+        T_0 = sc.T_w_c_star @ Pose(R_off, offset)
+        ok = jnp.all(in_view(sc.arm.camera, world_to_camera(T_0, p_w)))
         if arm:
-            q0, ok_ik, _ = solve_ik(sc.arm, R_0, t_0, sc.q_star)
+            q0, ok_ik, _ = solve_ik(sc.arm, T_0.R, T_0.t, sc.q_star)
             return q0, ok & ok_ik
         return sc.q_star, ok
 
@@ -317,27 +396,11 @@ def initial_pose(sc: Scenario, key: Array, poses: PoseSampling, *, arm: bool):
     return offsets[first], R_offs[first], q0s[first], jnp.any(oks)
 
 
-def _models(sc: Scenario, conds: Conditions, c: Array):
-    cam = sc.arm.camera
-    scale = 1.0 + conds.focal_error[c]
-    cam_m = dataclasses.replace(cam, fx=cam.fx * scale, fy=cam.fy * scale)
-    face = sc.target.face
-    s = 1.0 + conds.side_error[c]
-    return cam_m, Rectangle(face.a * s, face.b * s)
-
-
 def camera_settings(s: RunConfig) -> ServoSettings:
     """The free-flying camera's loop for scenario ``s``: one step per camera
-    frame, the scenario's vision law; it never stops early (the settling band
-    decides)."""
-    return ServoSettings(
-        dt=1.0 / s.camera_rate,
-        threshold=0.0,
-        v_max=s.v_max,
-        w_max=math.radians(s.w_max_deg),
-        continuity_rate=s.continuity_rate,
-        depth_method=s.depth_method,
-    )
+    frame, the scenario's vision law (:meth:`RunConfig.vision`); it never stops
+    early (the settling band decides)."""
+    return ServoSettings(vision=s.vision(threshold=0.0))
 
 
 def camera_steps(s: RunConfig) -> int:
@@ -345,18 +408,36 @@ def camera_steps(s: RunConfig) -> int:
     return int(math.ceil(s.duration * s.camera_rate))
 
 
-def exact_images(sc: Scenario, R_w_c: Array, t_w_c: Array) -> Array:
-    """The exact images (T, 4, 2) [px] (no rounding, no noise) of the target from
-    the camera poses ``R_w_c`` (T, 3, 3), ``t_w_c`` (T, 3)."""
-    ep = sc.episode
-    p_w = transform_points(ep.R_w_o, ep.t_w_o, sc.target.p_o)
-    return jax.vmap(lambda R, t: project(sc.arm.camera, (p_w - t[None, :]) @ R))(R_w_c, t_w_c)
+class BackendRun(NamedTuple):
+    """A rollout on either backend, with its frame period [s]."""
+
+    rollout: Any  # jaxservo.Rollout (camera) or jaxservo.ArmRollout (arm)
+    frame_dt: float
 
 
-def exact_pixel_errors(sc: Scenario, R_w_c: Array, t_w_c: Array) -> Array:
-    """Largest vertex error [px] (T,) of the exact images from the camera poses."""
-    uv = exact_images(sc, R_w_c, t_w_c)
-    return jnp.max(jnp.sqrt(jnp.sum((uv - sc.episode.uv_star[None]) ** 2, axis=-1)), axis=-1)
+def backend_rollout(
+    backend: str, sc: Scenario, s: RunConfig, episode, key: Array, *, remat: bool = False
+) -> BackendRun:
+    """Roll out ``episode`` (an :class:`jaxservo.Episode` on ``camera``, an
+    :class:`jaxservo.ArmEpisode` on ``arm``) under scenario ``s``'s loop: the one
+    path of the studies and the tuning to both simulators. Their histories
+    share the per-frame names (:data:`jaxservo.vision_law.FRAME_FIELDS`)."""
+    if backend == "arm":
+        settings = s.settings()._replace(remat=remat)
+        r = arm_rollout(sc.arm, sc.target, episode, key, frames=s.frames(sc.arm), settings=settings)
+        return BackendRun(r, settings.steps_per_frame(sc.arm.dt) * sc.arm.dt)
+    settings = camera_settings(s)._replace(remat=remat)
+    r = camera_rollout(sc.arm.camera, sc.target, episode, key, steps=camera_steps(s), settings=settings)
+    return BackendRun(r, settings.dt)
+
+
+def backend_episode(backend: str, sc: Scenario, offset: Array, R_off: Array, q0: Array, **fields):
+    """The scenario's episode on ``backend`` from the initial camera pose
+    ``(R_off, offset)`` relative to the desired one (``q0`` its joint angles on
+    the arm), with the vision-law ``fields`` replaced."""
+    if backend == "arm":
+        return sc.episode._replace(q0=q0, **fields)
+    return camera_episode(sc, sc.T_w_c_star @ Pose(R_off, offset))._replace(**fields)
 
 
 def _depth_stats(z_est, z_true, valid):
@@ -369,12 +450,24 @@ def _depth_stats(z_est, z_true, valid):
     return rms, mx, first, jnp.sum(~valid).astype(jnp.int32)
 
 
-def _common(
-    d: EpisodeDraw, pixel_error, true_error, frame_dt, settle_px, z_est, z_true, z_valid, visible, v_c
-):
-    settled, t_settle = settling(true_error, settle_px, frame_dt)
-    rms, mx, first, invalid = _depth_stats(z_est, z_true, z_valid)
+def episode_metrics(cfg: StudyConfig, sc: Scenario, conds: dict, index: Array) -> dict:
+    """Metrics (dict of scalars, :data:`METRIC_DOCS`) of episode ``index`` on
+    ``cfg.backend``. Pure and written for one episode: ``vmap`` it over indices."""
+    arm = cfg.backend == "arm"
+    d = draw_episode(cfg, sc, conds, index, arm=arm)
+    fields = condition_fields(sc, conds, d.condition)
+    if arm:
+        fields.update(R_f_c_model=sc.arm.R_f_c @ d.R_err, t_f_c_model=sc.arm.t_f_c + sc.arm.R_f_c @ d.t_err)
+    else:
+        fields.update(R_c_m=d.R_err, t_c_m=d.t_err)
+    episode = backend_episode(cfg.backend, sc, d.offset, d.R_off, d.q0, **fields)
+    r, frame_dt = backend_rollout(cfg.backend, sc, cfg.scenario, episode, d.noise_key)
+    h = r.history
+    settled, t_settle = settling(h.true_pixel_error, cfg.scenario.settle_px, frame_dt)
+    rms, mx, first, invalid = _depth_stats(h.z_est, h.z_true, h.z_valid)
     angle = jnp.arccos(jnp.clip(0.5 * (jnp.trace(d.R_off) - 1.0), -1.0, 1.0))
+    nan = jnp.full((), jnp.nan, h.pixel_error.dtype)
+    no = jnp.zeros((), bool)
     return dict(
         offset_x_m=d.offset[0],
         offset_y_m=d.offset[1],
@@ -383,113 +476,24 @@ def _common(
         start_ok=d.start_ok,
         converged=settled & d.start_ok,
         settling_time_s=t_settle,
-        initial_pixel_error_px=pixel_error[0],
-        final_pixel_error_px=pixel_error[-1],
-        final_true_pixel_error_px=true_error[-1],
-        peak_pixel_error_px=jnp.max(pixel_error),
-        left_image=jnp.any(~visible),
-        initial_depth_m=jnp.mean(z_true[0]),
+        initial_pixel_error_px=h.pixel_error[0],
+        final_pixel_error_px=h.pixel_error[-1],
+        final_true_pixel_error_px=h.true_pixel_error[-1],
+        peak_pixel_error_px=jnp.max(h.pixel_error),
+        left_image=jnp.any(~h.visible),
+        joint_limit=r.joint_limit if arm else no,
+        singular=r.singular if arm else no,
+        initial_depth_m=jnp.mean(h.z_true[0]),
         depth_error_first=first,
         depth_error_rms=rms,
         depth_error_max=mx,
         depth_invalid_frames=invalid,
-        peak_speed_m_s=jnp.max(jnp.sqrt(jnp.sum(v_c[:, :3] ** 2, axis=1))),
-        peak_rate_deg_s=jnp.degrees(jnp.max(jnp.sqrt(jnp.sum(v_c[:, 3:] ** 2, axis=1)))),
+        peak_speed_m_s=jnp.max(jnp.sqrt(jnp.sum(h.v_c[:, :3] ** 2, axis=1))),
+        peak_rate_deg_s=jnp.degrees(jnp.max(jnp.sqrt(jnp.sum(h.v_c[:, 3:] ** 2, axis=1)))),
+        peak_torque_Nm=jnp.max(h.tau_peak) if arm else nan,
+        peak_torque_fraction=jnp.max(h.tau_peak / sc.arm.tau_max) if arm else nan,
+        saturation_fraction=r.saturation if arm else nan,
     )
-
-
-def camera_episode(cfg: StudyConfig, sc: Scenario, conds: Conditions, index: Array) -> dict:
-    """Metrics of one episode on the free-flying camera (see :data:`METRIC_DOCS`)."""
-    d = draw_episode(cfg, sc, conds, index, arm=False)
-    c = d.condition
-    cam_m, face_m = _models(sc, conds, c)
-    ep = sc.episode
-    episode = Episode(
-        R_w_c=sc.R_w_c_star @ d.R_off,
-        t_w_c=sc.t_w_c_star + sc.R_w_c_star @ d.offset,
-        R_w_o=ep.R_w_o,
-        t_w_o=ep.t_w_o,
-        uv_star=ep.uv_star,
-        z_star=ep.z_star,
-        rule=conds.rule[c],
-        gain=jax.tree.map(lambda x: x[c], conds.gain),
-        noise_px=conds.noise_px[c],
-        rounding=conds.rounding[c],
-        z_const=ep.z_const,
-        latency=conds.latency[c],
-        camera_model=cam_m,
-        face_model=face_m,
-        R_c_m=d.R_err,
-        t_c_m=d.t_err,
-    )
-    settings = camera_settings(cfg.scenario)
-    r = camera_rollout(
-        sc.arm.camera, sc.target, episode, d.noise_key, steps=camera_steps(cfg.scenario), settings=settings
-    )
-    h = r.history
-    err = jnp.max(jnp.sqrt(jnp.sum((h.uv - ep.uv_star[None]) ** 2, axis=-1)), axis=-1)
-    err_exact = exact_pixel_errors(sc, h.R_w_c, h.t_w_c)
-    out = _common(
-        d, err, err_exact, settings.dt, cfg.scenario.settle_px, h.z_est, h.z_true, h.z_valid, h.visible, h.v
-    )
-    nan = jnp.full((), jnp.nan, err.dtype)
-    no = jnp.zeros((), bool)
-    out.update(
-        joint_limit=no, singular=no, peak_torque_Nm=nan, peak_torque_fraction=nan, saturation_fraction=nan
-    )
-    return out
-
-
-def arm_episode(cfg: StudyConfig, sc: Scenario, conds: Conditions, index: Array) -> dict:
-    """Metrics of one episode on the MJX arm (see :data:`METRIC_DOCS`)."""
-    d = draw_episode(cfg, sc, conds, index, arm=True)
-    c = d.condition
-    cam_m, face_m = _models(sc, conds, c)
-    arm = sc.arm
-    episode = sc.episode._replace(
-        q0=d.q0,
-        rule=conds.rule[c],
-        gain=jax.tree.map(lambda x: x[c], conds.gain),
-        noise_px=conds.noise_px[c],
-        rounding=conds.rounding[c],
-        latency=conds.latency[c],
-        camera_model=cam_m,
-        face_model=face_m,
-        R_f_c_model=arm.R_f_c @ d.R_err,
-        t_f_c_model=arm.t_f_c + arm.R_f_c @ d.t_err,
-    )
-    settings = cfg.scenario.settings()
-    frames = cfg.scenario.frames(arm)
-    r = arm_rollout(arm, sc.target, episode, d.noise_key, frames=frames, settings=settings)
-    h = r.history
-    frame_dt = settings.steps_per_frame(arm.dt) * arm.dt
-    out = _common(
-        d,
-        h.pixel_error,
-        h.true_pixel_error,
-        frame_dt,
-        settings.settle_px,
-        h.z_est,
-        h.z_true,
-        h.z_valid,
-        h.visible,
-        h.v_c,
-    )
-    out.update(
-        joint_limit=r.joint_limit,
-        singular=r.singular,
-        peak_torque_Nm=jnp.max(h.tau_peak),
-        peak_torque_fraction=jnp.max(h.tau_peak / arm.tau_max),
-        saturation_fraction=r.saturation,
-    )
-    return out
-
-
-def episode_metrics(cfg: StudyConfig, sc: Scenario, conds: Conditions, index: Array) -> dict:
-    """Metrics (dict of scalars) of episode ``index`` on ``cfg.backend``. Pure and
-    written for one episode: ``vmap`` it over indices."""
-    fn = arm_episode if cfg.backend == "arm" else camera_episode
-    return fn(cfg, sc, conds, index)
 
 
 #: Metric columns of the episode table and their meaning (units in the names).

@@ -291,7 +291,7 @@ def finish(
         failed.append(f"the per-condition summary: {type(e).__name__}: {e}")
     if s is not None:
         try:
-            figures = study_figures(df, s, out)
+            figures = study_figures(df, out)
         except Exception as e:
             failed.append(f"the figures: {type(e).__name__}: {e}")
     ok = df["start_ok"].to_numpy(bool)

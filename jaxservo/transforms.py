@@ -1,10 +1,12 @@
-"""Rigid transforms: SO(3) exponential and point transforms.
+"""Rigid transforms: SO(3) and SE(3) exponentials, point transforms and :class:`Pose`.
 
 Naming follows jaxlie: ``R_c_o`` rotates object-frame vectors into the camera
 frame, ``p_c = R_c_o @ p_o + t_c_o``.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -82,3 +84,67 @@ def so3_log(R: Array) -> Array:
     theta = jnp.arctan2(s, c)
     scale = jnp.where(small, 1.0 + s2 / 6.0, theta / s)
     return scale * w
+
+
+@dataclasses.dataclass(frozen=True)
+class Pose:
+    """A rigid transform ``T_a_b`` (a frozen pytree): rotation ``R`` (3, 3) and
+    translation ``t`` (3,) [m] taking frame-b coordinates to frame a,
+    ``p_a = T_a_b @ p_b = R p_b + t``.
+
+    Compose with ``@`` (``T_a_c = T_a_b @ T_b_c``), apply to points with ``@``
+    (``p_a = T_a_b @ p_b`` for ``p_b`` (3,) or (n, 3)), invert with
+    :meth:`inverse` (``T_b_a``). Name variables by their frames (``T_w_c``: the
+    camera in the world), as jaxlie does.
+    """
+
+    R: Array
+    t: Array
+
+    @staticmethod
+    def identity(dtype=None) -> Pose:
+        return Pose(jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype))
+
+    @staticmethod
+    def exp(xi: Array) -> Pose:
+        """The pose of the twist ``xi = (v, w)`` (6,) integrated over unit time (:func:`se3_exp`)."""
+        return Pose(*se3_exp(xi))
+
+    def inverse(self) -> Pose:
+        """``T_b_a`` of ``T_a_b``: ``(R^T, -R^T t)``."""
+        return Pose(self.R.T, -(self.R.T @ self.t))
+
+    def __matmul__(self, other):
+        if isinstance(other, Pose):
+            return Pose(self.R @ other.R, self.R @ other.t + self.t)
+        p = jnp.asarray(other)
+        check_shape("Pose @ points", "points", p, (..., 3))
+        return p @ self.R.T + _like_points(self.t, p)
+
+    def as_matrix(self) -> Array:
+        """The (4, 4) homogeneous matrix (ViSP's ``vpHomogeneousMatrix``)."""
+        top = jnp.concatenate([self.R, self.t[:, None]], axis=1)
+        bottom = jnp.asarray([[0.0, 0.0, 0.0, 1.0]], top.dtype)
+        return jnp.concatenate([top, bottom], axis=0)
+
+    @staticmethod
+    def from_matrix(T: Array) -> Pose:
+        """The pose of a (4, 4) homogeneous matrix."""
+        T = jnp.asarray(T)
+        check_shape("Pose.from_matrix", "T", T, (4, 4))
+        return Pose(T[:3, :3], T[:3, 3])
+
+
+jax.tree_util.register_dataclass(Pose, data_fields=["R", "t"], meta_fields=[])
+
+
+def world_to_camera(T_w_c: Pose, p_w: Array) -> Array:
+    """Points ``p_w`` (n, 3) in the world -> the camera frame: ``T_w_c^-1 @ p_w``,
+    i.e. ``(p_w - t_w_c) R_w_c`` row-wise (no matrix inverse)."""
+    p_w = jnp.asarray(p_w)
+    return (p_w - _like_points(T_w_c.t, p_w)) @ T_w_c.R
+
+
+def _like_points(t: Array, p: Array) -> Array:
+    """``t`` (3,) shaped to broadcast against points ``p`` (..., 3) without rank promotion."""
+    return jnp.reshape(t, (1,) * (jnp.ndim(p) - 1) + (3,))

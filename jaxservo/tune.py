@@ -32,11 +32,9 @@ from jaxservo.config import Label, Seed, require
 from jaxservo.ibvs import Gain
 from jaxservo.joint_control import PIGains
 from jaxservo.scenario import GainConfig, RunConfig, Scenario
-from jaxservo.sim_arm import rollout as arm_rollout
-from jaxservo.sim_arm import settling
 from jaxservo.sim_camera import Episode
-from jaxservo.sim_camera import rollout as camera_rollout
-from jaxservo.study import PoseSampling, camera_settings, camera_steps, exact_images, initial_pose
+from jaxservo.study import PoseSampling, backend_episode, backend_rollout, initial_pose
+from jaxservo.vision_law import settling
 
 Array = jax.Array
 
@@ -325,24 +323,7 @@ def scenarios(cfg: TuneConfig, sc: Scenario, split: int, n: int) -> Scenarios:
     def one(j):
         k_pose, k_noise = jax.random.split(jax.random.fold_in(base, j))
         offset, R_off, q0, ok = initial_pose(sc, k_pose, cfg.poses, arm=arm)
-        ep = sc.episode
-        if arm:
-            return ep._replace(q0=q0), k_noise, ok
-        episode = Episode(
-            R_w_c=sc.R_w_c_star @ R_off,
-            t_w_c=sc.t_w_c_star + sc.R_w_c_star @ offset,
-            R_w_o=ep.R_w_o,
-            t_w_o=ep.t_w_o,
-            uv_star=ep.uv_star,
-            z_star=ep.z_star,
-            rule=ep.rule,
-            gain=ep.gain,
-            noise_px=ep.noise_px,
-            rounding=ep.rounding,
-            z_const=ep.z_const,
-            latency=ep.latency,
-        )
-        return episode, k_noise, ok
+        return backend_episode(cfg.backend, sc, offset, R_off, q0), k_noise, ok
 
     eps, keys, ok = jax.vmap(one)(jnp.arange(n))
     return Scenarios(eps, keys, ok)
@@ -388,22 +369,12 @@ def episode_loss(cfg: TuneConfig, sc: Scenario, theta: Array, episode, key: Arra
     g = gains(cfg, theta)
     s, lc = cfg.scenario, cfg.loss
     cam = sc.arm.camera
-    if cfg.backend == "arm":
-        settings = s.settings()._replace(remat=cfg.gradient == "reverse")
-        ep = episode._replace(gain=g.vision, pi=g.pi)
-        r = arm_rollout(sc.arm, sc.target, ep, key, frames=s.frames(sc.arm), settings=settings)
-        h = r.history
-        dt = settings.steps_per_frame(sc.arm.dt) * sc.arm.dt
-        uv, v, torque = h.uv_exact, h.v_c, jnp.sum(h.torque_excess)
-    else:
-        settings = camera_settings(s)._replace(remat=cfg.gradient == "reverse")
-        ep = episode._replace(gain=g.vision)
-        r = camera_rollout(cam, sc.target, ep, key, steps=camera_steps(s), settings=settings)
-        h = r.history
-        dt = settings.dt
-        uv, v = exact_images(sc, h.R_w_c, h.t_w_c), h.v
-        torque = jnp.zeros((), uv.dtype)
-    true_err = jnp.max(jnp.sqrt(jnp.sum((uv - ep.uv_star[None]) ** 2, axis=-1)), axis=-1)
+    arm = cfg.backend == "arm"
+    ep = episode._replace(gain=g.vision, pi=g.pi) if arm else episode._replace(gain=g.vision)
+    r, dt = backend_rollout(cfg.backend, sc, s, ep, key, remat=cfg.gradient == "reverse")
+    h = r.history
+    uv, v, true_err = h.uv_exact, h.v_c, h.true_pixel_error
+    torque = jnp.sum(h.torque_excess) if arm else jnp.zeros((), uv.dtype)
     e = normalize(cam, uv) - normalize(cam, ep.uv_star)[None]
     e2 = jnp.sum(e * e, axis=(1, 2))
     floor = 1.0 / (cam.fx * cam.fx)  # 1 px^2, so a start at the goal stays finite

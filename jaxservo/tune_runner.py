@@ -22,7 +22,9 @@ import functools
 import json
 import resource
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -62,13 +64,22 @@ def make_optimizer(cfg: TuneConfig):
     return optax.chain(optax.clip_by_global_norm(o.clip_norm), opt) if o.clip_norm else opt
 
 
+class Compiled(NamedTuple):
+    """The jitted functions of one tuning config, each ``f(sc, theta, batch)``."""
+
+    grad: Callable  # jaxservo.tune.loss_and_grad
+    terms: Callable  # jaxservo.tune.batch_terms (forward only)
+    grid: Callable  # batch_terms vmapped over a batch of theta (the grid search)
+
+
 @functools.lru_cache(maxsize=8)
-def _compiled(cfg: TuneConfig):
-    """The jitted gradient and forward-batch functions of ``cfg`` (shared by calls)."""
+def compiled(cfg: TuneConfig) -> Compiled:
+    """The jitted gradient and forward-batch functions of ``cfg``, shared by every
+    call with an equal config (so a test, a notebook and the runner compile once)."""
     grad = jax.jit(lambda sc, th, batch: loss_and_grad(cfg, sc, th, batch))
     terms = jax.jit(lambda sc, th, batch: batch_terms(cfg, sc, th, batch))
     grid = jax.jit(jax.vmap(lambda sc, th, batch: batch_terms(cfg, sc, th, batch), in_axes=(None, 0, None)))
-    return grad, terms, grid
+    return Compiled(grad, terms, grid)
 
 
 def setup(cfg: TuneConfig):
@@ -102,7 +113,7 @@ def _term_row(terms: LossTerms, used: np.ndarray) -> dict:
 def _forward(cfg: TuneConfig, sc, theta, batch):
     """The per-episode terms (numpy) of one theta on ``batch`` (the compiled
     forward batch) and the episodes used: a start and a finite loss."""
-    fn = _compiled(cfg)[1]
+    fn = compiled(cfg).terms
     t = jax.tree.map(np.asarray, fn(sc, jnp.asarray(theta, sc.arm.q_min.dtype), batch))
     return t, np.asarray(batch.ok) & np.isfinite(t.loss)
 
@@ -134,7 +145,7 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
     gradient of the training batch per step, each step saved as it ends (then
     ``on_step(k)`` is called). Returns the history rows and the last theta."""
 
-    grad_fn = _compiled(cfg)[0]
+    grad_fn = compiled(cfg).grad
     dtype = sc.arm.q_min.dtype
     opt = make_optimizer(cfg)
     # Committed to one device from the start, as optax's updates are: a change of
@@ -196,7 +207,7 @@ def grid_search(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True) ->
     per compiled call, each batch appended to ``grid.csv`` as it finishes."""
     if cfg.grid.points == 0:
         return []
-    grid_fn = _compiled(cfg)[2]
+    grid_fn = compiled(cfg).grid
     dtype = sc.arm.q_min.dtype
     thetas = grid_points(cfg)
     rows = _read_csv(out / "grid.csv")

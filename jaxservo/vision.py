@@ -10,7 +10,7 @@ rendered images, and a closed-loop episode driven by them.
   compared on the same problems.
 - :func:`servo_from_images` runs one arm episode on MuJoCo C whose camera
   frames are rendered and detected; jaxservo's compiled depth estimation and
-  control (:func:`jaxservo.sim_arm.vision_step`) act on the detected vertices.
+  control (:func:`jaxservo.sim_arm.arm_vision_step`) act on the detected vertices.
   The desired image is taught from a rendered image at the desired pose, as a
   real robot would be taught.
 
@@ -43,9 +43,10 @@ from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT
 from jaxservo.render import Renderer
 from jaxservo.sampling import sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, run_scenario
-from jaxservo.sim_arm import settling, vision_init, vision_step
+from jaxservo.sim_arm import arm_vision_step
 from jaxservo.stats import error_summary
-from jaxservo.transforms import transform_points
+from jaxservo.transforms import Pose, world_to_camera
+from jaxservo.vision_law import settling, vision_init
 
 #: The sampled face faces the camera at R_c_o = I with its normal away from it;
 #: the MJCF target's normal (+z) points at the camera: turn by pi about x.
@@ -322,12 +323,12 @@ class _Compiled:
     """The jaxservo vision functions the image loop calls, compiled once per process."""
 
     first = staticmethod(jax.jit(vision_init, static_argnames="settings"))
-    step = staticmethod(jax.jit(vision_step, static_argnames=("settings", "frame_dt")))
+    step = staticmethod(jax.jit(arm_vision_step, static_argnames=("settings", "frame_dt")))
 
 
-def _c_camera_pose(m, d, site: int) -> tuple[np.ndarray, np.ndarray]:
+def _c_camera_pose(d, site: int) -> Pose:
     R_mj = d.site_xmat[site].reshape(3, 3)
-    return np.asarray(rotation_mujoco_to_camera(jnp.asarray(R_mj))), d.site_xpos[site].copy()
+    return Pose(np.asarray(rotation_mujoco_to_camera(jnp.asarray(R_mj))), d.site_xpos[site].copy())
 
 
 def servo_from_images(
@@ -354,7 +355,7 @@ def servo_from_images(
     n = settings.steps_per_frame(arm.dt)
     frame_dt = n * arm.dt
     frames = sc_cfg.frames(arm)
-    p_w = np.asarray(transform_points(episode.R_w_o, episode.t_w_o, sc.target.p_o))
+    p_w = np.asarray(Pose(episode.R_w_o, episode.t_w_o) @ sc.target.p_o)
     d = mujoco.MjData(m)
     eye = arm.eye_site
 
@@ -362,8 +363,7 @@ def servo_from_images(
         """Kinematics of ``d`` (for the Jacobian too) and the vertices in the true camera frame (4, 3)."""
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
-        R_w_c, t_w_c = _c_camera_pose(m, d, eye)
-        return (p_w - t_w_c) @ R_w_c
+        return np.asarray(world_to_camera(_c_camera_pose(d, eye), jnp.asarray(p_w)))
 
     def view(q, reference):
         d.qpos[:] = q
@@ -387,7 +387,7 @@ def servo_from_images(
         raise ConfigError(
             "scenario.initial_offset", "an initial view in which the square is detected", det.reason
         )
-    state = _Compiled.first(episode, settings, jnp.asarray(det.uv), jnp.asarray(p_c[:, 2]))
+    state = _Compiled.first(episode, settings.vision, jnp.asarray(det.uv), jnp.asarray(p_c[:, 2]))
     gains = PIGains(np.asarray(episode.pi.kp), np.asarray(episode.pi.ki))
     pi = pi_init(m.nv, np.float64, xp=np)
     tau_max = np.asarray(arm.tau_max)
@@ -406,10 +406,10 @@ def servo_from_images(
         tc = time.perf_counter()
         if det.ok:
             J_c = c_camera_jacobian(m, d, arm.flange_site, arm.flange_body, R_f_c, t_f_c)
-            qd_ref, v_c, z_est, _, _, state = _Compiled.step(
+            qd_ref, _, out, state = _Compiled.step(
                 episode, settings, state, jnp.asarray(det.uv), jnp.asarray(p_c[:, 2]), J_c, frame_dt
             )
-            qd_ref, v_c, z_est = np.asarray(qd_ref), np.asarray(v_c), np.asarray(z_est)
+            qd_ref, v_c, z_est = np.asarray(qd_ref), np.asarray(out.v_c), np.asarray(out.z_est)
             uv_prev = det.uv
         else:
             qd_ref, v_c, z_est = np.zeros(m.nv), np.zeros(6), np.full(4, np.nan)
@@ -444,7 +444,7 @@ def servo_from_images(
         h["detected"], np.linalg.norm(h["uv"] - uv_star, axis=-1).max(axis=-1), np.inf
     )
     h["true_pixel_error"] = np.linalg.norm(h["uv_exact"] - uv_star, axis=-1).max(axis=-1)
-    settled, t_settle = settling(jnp.asarray(h["pixel_error"]), settings.settle_px, frame_dt)
+    settled, t_settle = settling(jnp.asarray(h["pixel_error"]), settings.vision.settle_px, frame_dt)
     det_err = (h["uv"] - h["uv_exact"])[h["detected"]]
     summary = {
         "frames": frames,

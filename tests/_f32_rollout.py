@@ -1,23 +1,24 @@
 """Worker of ``test_arm.test_largest_batch_in_float32_matches_float64``: the arm
 rollout at the largest shipped batch (4096) in JAX's default configuration
-(float32, x64 off), in its own process. Writes its results to ``argv[1]`` (.npz).
+(float32, x64 off), in its own process (the ``arm-f32`` job of tests/_jobs.py).
+Writes its results to ``argv[1]`` (.npz).
 
 MJX under ``jax_enable_x64`` promotes some float32 intermediates to float64
 (e.g. its empty joint-anchor arrays), so float32 runs as users run it: x64 off.
 """
 
-import os
 import sys
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from jaxservo.runtime import configure_jax
+from tests._jobs import MIN_COMPILE_TIME_S
+
+configure_jax("float32", min_compile_time_s=MIN_COMPILE_TIME_S)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
-jax.config.update("jax_compilation_cache_dir", os.environ["JAXSERVO_JAX_CACHE"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 from jaxservo.ibvs import constant_gain  # noqa: E402
 from jaxservo.scenario import rollout_batch  # noqa: E402

@@ -2,20 +2,13 @@
 tests._study_worker CONFIG OUT STOP_AFTER``. After writing ``STOP_AFTER`` chunks
 (0: never) it waits, so that a test can kill it part way."""
 
-import os
 import sys
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from jaxservo.runtime import configure_jax
+from tests._jobs import MIN_COMPILE_TIME_S
 
-import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.environ.get("JAXSERVO_JAX_CACHE", os.path.expanduser("~/.cache/jaxservo/jax")),
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+configure_jax("float64", min_compile_time_s=MIN_COMPILE_TIME_S)
 
 from jaxservo import config as cfgmod  # noqa: E402
 from jaxservo.study import StudyConfig  # noqa: E402

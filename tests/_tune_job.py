@@ -1,5 +1,5 @@
-"""Background worker of tests/test_tune.py (started at collection by conftest.py,
-so its compiles use the second core while other modules run).
+"""Background worker of tests/test_tune.py (the ``tune-*`` jobs of
+tests/_jobs.py, so its compiles use the second core while other modules run).
 
   python -m tests._tune_job arm OUT.json   the arm's reverse-mode gradient against
                                            central finite differences (float64)
@@ -11,21 +11,19 @@ so its compiles use the second core while other modules run).
 
 import dataclasses
 import json
-import os
 import sys
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-
-import jax  # noqa: E402
+from jaxservo.runtime import configure_jax
+from tests._jobs import MIN_COMPILE_TIME_S
 
 MODE, OUT = sys.argv[1], sys.argv[2]
-jax.config.update("jax_enable_x64", MODE != "f32")
-jax.config.update("jax_numpy_rank_promotion", "raise")
-jax.config.update("jax_compilation_cache_dir", os.environ["JAXSERVO_JAX_CACHE"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+configure_jax("float32" if MODE == "f32" else "float64", min_compile_time_s=MIN_COMPILE_TIME_S)
 
+import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
 
 from jaxservo import config  # noqa: E402
 from jaxservo.tune import TuneConfig, batch_terms, initial_params, loss_and_grad  # noqa: E402

@@ -1,55 +1,27 @@
-"""Strict test configuration (equinox style) and a shared JAX compilation cache.
+"""Strict test configuration (equinox style), a shared JAX compilation cache and
+the session's background jobs (tests/_jobs.py).
 
 float64 is enabled so both precisions can be tested: float32 tests pass float32
 arrays explicitly and the library keeps their dtype.
 """
 
-import os
+import jax
+import pytest
 
-# Entry point: set the XLA CPU flag before JAX starts (docs/scale.md).
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from jaxservo.runtime import configure_jax
+from tests import _jobs
 
-import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)
+# Entry point: the XLA CPU flag (set before JAX starts, docs/scale.md), x64 and
+# the persistent cache ($JAXSERVO_JAX_CACHE) with the tests' lower threshold.
+configure_jax("float64", min_compile_time_s=_jobs.MIN_COMPILE_TIME_S)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.environ.get("JAXSERVO_JAX_CACHE", os.path.expanduser("~/.cache/jaxservo/jax")),
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
-def pytest_collection_finish(session):
-    """Start the tune and study tests' background processes as soon as they are
-    selected, so that their compiles overlap the other modules
-    (tests/_tune_jobs.py, tests/_study_jobs.py)."""
-    if any(item.nodeid.startswith("tests/test_tune.py") for item in session.items):
-        from tests import _tune_jobs
-
-        _tune_jobs.start(jax.config.jax_compilation_cache_dir)
-    if any(item.nodeid.startswith("tests/test_study.py") for item in session.items):
-        import tempfile
-        from pathlib import Path
-
-        from tests import _study_jobs
-
-        _study_jobs.start(
-            Path(tempfile.mkdtemp(prefix="jaxservo-study-jobs-")), jax.config.jax_compilation_cache_dir
-        )
-
-
-def pytest_runtest_setup(item):
-    from tests import _study_jobs
-
-    if item.nodeid >= "tests/test_depth.py":
-        _study_jobs.start_arm()
-    if item.nodeid >= "tests/test_ibvs.py":
-        _study_jobs.start_sharded()
-
-
-def pytest_sessionfinish(session, exitstatus):
-    from tests import _study_jobs, _tune_jobs
-
-    _study_jobs.stop()
-    _tune_jobs.stop()
+@pytest.fixture(scope="session", autouse=True)
+def background_jobs(request, tmp_path_factory):
+    """Start the background jobs that the selected test files use (in the
+    registry's order, whatever the tests' order) and kill them all at the end."""
+    modules = {item.path.name for item in request.session.items}
+    registry = _jobs.start(tmp_path_factory.mktemp("jobs"), jax.config.jax_compilation_cache_dir, modules)
+    yield registry
+    _jobs.stop()

@@ -137,7 +137,7 @@ def test_readme_and_docs_links_resolve():
                 continue
             assert (page.parent / target).exists(), f"{page.name}: {target}"
     readme = (ROOT / "README.md").read_text()
-    for doc in ("model.md", "conventions.md", "api.md", "scale.md", "extending.md"):
+    for doc in ("model.md", "conventions.md", "api.md", "scale.md", "extending.md", "visp.md"):
         assert f"(docs/{doc})" in readme
 
 

@@ -1,11 +1,6 @@
 """The eye-in-hand arm: model, kinematics, control and the MJX rollout, against
 MuJoCo C, the UR5e's DH parameters, finite differences and closed-form facts."""
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -16,15 +11,15 @@ from mujoco import mjx
 from jaxservo import arm as A
 from jaxservo import arm_c
 from jaxservo.joint_control import PIGains, PIState, pi_torque
-from jaxservo.sim_arm import ArmSettings, settling, vision_law
+from jaxservo.sim_arm import ArmSettings
 from jaxservo.transforms import so3_exp
-from tests import _arm
+from jaxservo.vision_law import VisionSettings, settling, vision_init, vision_step
+from tests import _arm, _jobs
 
 # UR5e DH parameters (Universal Robots): the oracle for the MJCF's kinematics.
 DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
 DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
 DH_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
-ROOT = Path(__file__).resolve().parents[1]
 #: MJX against MuJoCo C over one second (float64): the physics is the same.
 MJX_C_TOL_RAD = 1e-9
 
@@ -124,20 +119,20 @@ def test_camera_jacobian_matches_finite_differences_and_mj_jac(sc):
 
 
 def test_ik_reaches_poses_and_reports_failure(sc):
-    from jaxservo.scenario import _solve_ik  # the compiled IK every scenario uses
+    from jaxservo.scenario import solve_ik_compiled  # the compiled IK every scenario uses
 
     arm = sc.arm
     rng = np.random.default_rng(2)
     fk = jax.jit(lambda q: A.camera_pose_at(arm, q))
     for dq in rng.uniform(-0.3, 0.3, (3, 6)):
         R, t = fk(sc.q_star + jnp.asarray(dq))
-        q, ok, err = _solve_ik(arm, R, t, sc.q_star)
+        q, ok, err = solve_ik_compiled(arm, R, t, sc.q_star)
         assert bool(ok) and float(err) < 1e-9
         R2, t2 = fk(q)
         np.testing.assert_allclose(np.asarray(t2), np.asarray(t), atol=1e-10)
         np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-10)
     # Out of reach (2 m away): not ok, finite.
-    q, ok, err = _solve_ik(arm, R, t + jnp.asarray([2.0, 0.0, 0.0]), sc.q_star)
+    q, ok, err = solve_ik_compiled(arm, R, t + jnp.asarray([2.0, 0.0, 0.0]), sc.q_star)
     assert not bool(ok) and np.all(np.isfinite(np.asarray(q)))
 
 
@@ -304,42 +299,20 @@ def test_one_frame_latency_applies_the_previous_image(sc, batch_run):
 
 
 def _twist(ep, uv, z_true):
-    from jaxservo.ibvs import ibvs_controller
-
-    s = _arm.SETTINGS
-    e, L_hat, _, _ = vision_law(ep, s, uv, z_true)
-    ctrl = ibvs_controller(ep.gain, rcond=s.rcond, v_max=s.v_max, w_max=s.w_max)
-    v, _ = ctrl.step(L_hat, e, ctrl.init(L_hat, e), 0.033)
-    return v
-
-
-@pytest.fixture(scope="module", autouse=True)
-def f32_job(tmp_path_factory):
-    """The float32 batch of 4096 runs in its own process, started when this module
-    starts so that it overlaps the other tests (XLA keeps about one of the two
-    cores busy here)."""
-    tmp = tmp_path_factory.mktemp("f32")
-    out, log = tmp / "f32.npz", tmp / "stderr.txt"
-    env = {**os.environ, "JAXSERVO_JAX_CACHE": jax.config.jax_compilation_cache_dir, "JAX_ENABLE_X64": "0"}
-    with open(log, "wb") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "tests._f32_rollout", str(out)], env=env, cwd=ROOT, stderr=err
-        )
-    yield proc, out, log
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
+    """The shared law's first twist on one image (no latency, no continuity term)."""
+    s = _arm.SETTINGS.vision
+    out, _ = vision_step(ep, s, vision_init(ep, s, uv, z_true), uv, z_true, 0.033)
+    return out.v_c
 
 
 @pytest.mark.timeout(500)
-def test_largest_batch_in_float32_matches_float64(batch_run, f32_job):
+def test_largest_batch_in_float32_matches_float64(batch_run):
     """The largest batch the project ships (4096, the benchmark's) in float32 with
-    JAX's default configuration (x64 off, its own process), under a timeout: it
-    finishes, stays finite, and its nominal episode follows the float64 one."""
-    proc, out, log = f32_job
-    proc.wait(timeout=480)
-    assert proc.returncode == 0, log.read_text()[-3000:]
-    with np.load(out) as res:
+    JAX's default configuration (x64 off, its own process: the background job
+    ``arm-f32``), under a timeout: it finishes, stays finite, and its nominal
+    episode follows the float64 one."""
+    job = _jobs.get("arm-f32").wait(480)
+    with np.load(job.out) as res:
         q, x64 = res["q"], bool(res["x64"])
     assert not x64 and q.dtype == np.float32 and q.shape[0] == 4096
     assert np.all(np.isfinite(q))
@@ -352,6 +325,6 @@ def test_largest_batch_in_float32_matches_float64(batch_run, f32_job):
 
 
 def test_arm_settings_validate():
-    with pytest.raises(ValueError, match="camera_rate"):
-        ArmSettings(camera_rate=5000.0).steps_per_frame(0.001)
+    with pytest.raises(ValueError, match="camera rate"):
+        ArmSettings(VisionSettings(rate=5000.0)).steps_per_frame(0.001)
     assert ArmSettings().steps_per_frame(0.001) == 33

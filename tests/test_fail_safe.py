@@ -137,6 +137,19 @@ def _swaps(value) -> list:
     return ["abc", 3, [1, 2], True]  # a mapping
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_config_passes_its_check(name, tmp_path):
+    """The uncorrupted files are the baseline of the corruptions: each one is a
+    valid config of its command (poses reachable and in view) and nothing is
+    written by ``--check``."""
+    out = tmp_path / "out"
+    rc, stdout, stderr = _cli(
+        [*_command(name), "--config", str(ROOT / "configs" / name), "--check", "--out", str(out)]
+    )
+    assert rc == 0, stderr
+    assert "valid" in stdout and not out.exists()
+
+
 @st.composite
 def corruptions(draw):
     """(file name, corrupted data, kind, path label the message must name or None

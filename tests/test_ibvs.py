@@ -9,7 +9,8 @@ import pytest
 
 import jaxservo as js
 from jaxservo import ibvs
-from jaxservo.sim_camera import VISP, Episode, ServoSettings, Target, rollout
+from jaxservo.geometry import Target
+from jaxservo.sim_camera import VISP, Episode, ServoSettings, rollout
 from jaxservo.transforms import se3_exp, so3_exp, transform_points
 
 
@@ -151,6 +152,68 @@ def test_depth_rules():
         ibvs.rule_index("median")
 
 
+def test_interaction_forms_and_depth_sources():
+    """Every form at every source is the closed form; a traced (vmapped) index
+    selects the same matrix; each legacy rule is its pair."""
+    xy = jnp.array([[0.1, 0.0], [0.0, 0.1], [-0.1, 0.0]])
+    xs = jnp.array([[0.05, 0.0], [0.0, 0.05], [-0.05, 0.0]])
+    zt, ze, zs = jnp.full(3, 0.5), jnp.full(3, 0.6), jnp.full(3, 0.4)
+    L = ibvs.interaction_matrix
+    L_first = L(xy * 1.3, jnp.full(3, 0.9))
+    depth = {"true": zt, "estimated": ze, "constant": jnp.full(3, 0.7)}
+    for source, Z in depth.items():
+        np.testing.assert_array_equal(ibvs.depths_of(source, z_true=zt, z_est=ze, z_const=0.7), Z)
+        want = {
+            "current": L(xy, Z),
+            "desired": L(xs, zs),
+            "mean": 0.5 * (L(xy, Z) + L(xs, zs)),
+            "paper": L(xy, 0.5 * (zs + Z)),
+            "constant": L_first,
+        }
+        for form, expect in want.items():
+            got = ibvs.interaction_estimate(form, xy, xs, Z, zs, L_first)
+            np.testing.assert_allclose(got, expect, atol=1e-15)
+        traced = jax.vmap(lambda i: ibvs.interaction_estimate(i, xy, xs, Z, zs, L_first))(
+            jnp.arange(len(ibvs.INTERACTION_FORMS))
+        )
+        for i, form in enumerate(ibvs.INTERACTION_FORMS):
+            np.testing.assert_allclose(traced[i], want[form], atol=1e-15)
+    for rule, (form, source) in ibvs.LEGACY_RULES.items():
+        Z = depth[source]
+        old = ibvs.estimated_interaction(rule, xy, xs, z_true=zt, z_est=ze, z_star=zs, z_const=0.7)
+        np.testing.assert_array_equal(old, ibvs.interaction_estimate(form, xy, xs, Z, zs))
+    with pytest.raises(ValueError, match="interaction"):
+        ibvs.form_index("median")
+    with pytest.raises(ValueError, match="depth_source"):
+        ibvs.source_index("guess")
+
+
+def test_legacy_rule_keyword_maps_to_its_pair():
+    """``Episode(rule=...)`` (deprecated) warns and stores the pair's indices."""
+    with pytest.warns(DeprecationWarning, match="rule"):
+        old = _episode_fields(rule="constant")
+    new = _episode_fields(interaction="current", depth_source="constant")
+    assert int(old.interaction) == int(new.interaction) == 0
+    assert int(old.depth_source) == int(new.depth_source) == ibvs.DEPTH_SOURCES.index("constant")
+    with pytest.raises(ValueError, match="either"):
+        with pytest.warns(DeprecationWarning):
+            _episode_fields(rule="paper", interaction="paper")
+
+
+def _episode_fields(**kw):
+    z = jnp.zeros(3)
+    return Episode(
+        R_w_c=jnp.eye(3),
+        t_w_c=z,
+        R_w_o=jnp.eye(3),
+        t_w_o=z,
+        uv_star=jnp.zeros((4, 2)),
+        z_star=jnp.ones(4),
+        gain=ibvs.constant_gain(0.5),
+        **kw,
+    )
+
+
 def test_continuity_term_starts_from_zero():
     L = jnp.asarray(np.random.default_rng(2).normal(size=(8, 6)))
     e = jnp.asarray(np.random.default_rng(3).normal(size=8)) * 0.01
@@ -171,8 +234,14 @@ FACE = js.square(0.02)
 DT = 0.01
 
 
+def _settings(**kw) -> ServoSettings:
+    """The free camera at 1 / DT (100 Hz), saturation at 1 m/s and 90 deg/s."""
+    return ServoSettings(js.VisionSettings(rate=1 / DT, v_max=1.0, w_max=float(np.pi / 2), **kw))
+
+
 def _episode(rule, *, rounding=False, noise=0.0, dx=0.01, rz=0.1, gain=0.5, z=0.35):
-    """Target at the world origin; desired camera 0.35 m in front, fronto-parallel."""
+    """Target at the world origin; desired camera 0.35 m in front, fronto-parallel;
+    ``rule`` a legacy name, given as its (interaction, depth_source) pair."""
     R_w_o, t_w_o = jnp.eye(3), jnp.zeros(3)
     # Desired camera: looking along world +z at the target from z = -0.35.
     R_w_cs, t_w_cs = jnp.eye(3), jnp.array([0.0, 0.0, -z])
@@ -186,7 +255,8 @@ def _episode(rule, *, rounding=False, noise=0.0, dx=0.01, rz=0.1, gain=0.5, z=0.
         t_w_o=t_w_o,
         uv_star=js.project(CAM, p_cs),
         z_star=p_cs[:, 2],
-        rule=ibvs.rule_index(rule),
+        interaction=ibvs.rule_pair(rule)[0],
+        depth_source=ibvs.rule_pair(rule)[1],
         gain=ibvs.constant_gain(gain),
         noise_px=jnp.asarray(noise),
         rounding=jnp.asarray(rounding),
@@ -197,11 +267,7 @@ def _episode(rule, *, rounding=False, noise=0.0, dx=0.01, rz=0.1, gain=0.5, z=0.
 @functools.cache
 def _batched(steps):
     return jax.jit(
-        jax.vmap(
-            lambda ep, k: rollout(
-                CAM, FACE, ep, k, steps=steps, settings=ServoSettings(dt=DT, threshold=1e-12)
-            )
-        )
+        jax.vmap(lambda ep, k: rollout(CAM, FACE, ep, k, steps=steps, settings=_settings(threshold=1e-12)))
     )
 
 
@@ -214,7 +280,7 @@ def _run(episodes, steps=400):
 def test_small_displacement_decays_at_the_gain_rate():
     gain = 0.5
     r = _run([_episode("true", dx=0.002, rz=0.01, gain=gain)])
-    err = np.asarray(r.history.error[0])
+    err = np.asarray(r.history.feature_error[0])
     # |e|^2 decays as exp(-2 lambda t) for exact L; per step (1 - lambda dt)^2 to first order.
     ratio = err[51:151] / err[50:150]
     np.testing.assert_allclose(ratio, np.exp(-2 * gain * DT), rtol=2e-3)
@@ -228,14 +294,14 @@ def test_estimated_depth_without_noise_matches_true_depth_and_rounding_is_bounde
     np.testing.assert_allclose(h.t_w_c[1], h.t_w_c[0], atol=1e-9)
     # Fronto-parallel views are P3P double roots, where float64 keeps ~sqrt(eps).
     np.testing.assert_allclose(h.z_est[1], h.z_true[1], rtol=1e-7)
-    err = np.asarray(h.error)
+    err = np.asarray(h.feature_error)
     for i in (0, 1, 3):  # exp(-2 lambda t) over 15 s at lambda = 0.5: about 3e-7
         assert err[i, -1] < 1e-6 * err[i, 0]
     # Rounding: the error settles at the rounding level (half a pixel per coordinate).
-    final = float(h.error[2][-1])
+    final = float(h.feature_error[2][-1])
     bound = 8 * (0.5 / float(CAM.fx)) ** 2  # 8 coordinates, each off by at most 0.5 px
     assert final <= bound
-    assert np.all(np.isfinite(np.asarray(h.v)))
+    assert np.all(np.isfinite(np.asarray(h.v_c)))
 
 
 @pytest.mark.parametrize("rule", ["current", "paper", "desired", "mean"])
@@ -277,7 +343,7 @@ def test_batch_over_rules_gains_and_noise():
     r = _run(eps, steps=400)
     assert r.history.uv.shape == (4, 400, 4, 2)
     assert r.history.R_w_c.shape == (4, 400, 3, 3)
-    err = np.asarray(r.history.error)
+    err = np.asarray(r.history.feature_error)
     assert np.all(np.isfinite(err))
     assert np.all(err[:, -1] < err[:, 0])  # every setting reduces the error
     # Converged steps are masked: once inactive, the pose stays and the twist is zero.
@@ -286,7 +352,7 @@ def test_batch_over_rules_gains_and_noise():
         if not act.all():
             k = int(np.argmin(act))
             assert int(r.converged_step[i]) == k
-            np.testing.assert_array_equal(np.asarray(r.history.v[i, k:]), 0.0)
+            np.testing.assert_array_equal(np.asarray(r.history.v_c[i, k:]), 0.0)
 
 
 def test_visp_settings_one_step():
@@ -295,7 +361,7 @@ def test_visp_settings_one_step():
     ep = _episode("current", dx=0.05, rz=0.5, gain=20.0)  # a high gain: saturation is active
     r = rollout(CAM, FACE, ep, jax.random.PRNGKey(0), steps=2, settings=VISP)
     p_w = FACE.vertices()
-    p_c = (p_w - ep.t_w_c[None, :]) @ ep.R_w_c
+    p_c = js.world_to_camera(js.Pose(ep.R_w_c, ep.t_w_c), p_w)
     xy, xs = p_c[:, :2] / p_c[:, 2:3], js.normalize(CAM, ep.uv_star)
     e = np.asarray((xy - xs).reshape(-1))
     L = np.asarray(ibvs.interaction_matrix(xy, p_c[:, 2]))
@@ -304,7 +370,7 @@ def test_visp_settings_one_step():
     ratio = np.max(np.abs(v) / limits)
     assert ratio > 1.0  # this step is saturated
     v = v / ratio
-    np.testing.assert_allclose(r.history.v[0], v, atol=1e-9)
+    np.testing.assert_allclose(r.history.v_c[0], v, atol=1e-9)
     R, t = se3_exp(jnp.asarray(v) * 0.04)
     np.testing.assert_allclose(r.history.t_w_c[1], ep.t_w_c + ep.R_w_c @ t, atol=1e-12)
     np.testing.assert_allclose(r.history.R_w_c[1], ep.R_w_c @ R, atol=1e-12)
@@ -326,10 +392,8 @@ def test_cuboid_face_target():
         z_star=p_cs[:, 2],
         t_w_c=t_w_cs + jnp.array([0.01, -0.01, -0.02]),
     )
-    r = rollout(
-        CAM, target, ep, jax.random.PRNGKey(0), steps=600, settings=ServoSettings(dt=DT, threshold=1e-12)
-    )
-    err = np.asarray(r.history.error)
+    r = rollout(CAM, target, ep, jax.random.PRNGKey(0), steps=600, settings=_settings(threshold=1e-12))
+    err = np.asarray(r.history.feature_error)
     # With 8 features for 6 DOF, L pinv(L) is a projector: the decay is not purely
     # exponential once L changes along the path; require a 300-fold reduction.
     assert err[-1] < 3e-3 * err[0]
@@ -346,22 +410,23 @@ def test_largest_shipped_batch_runs():
     ep = _episode("current", rounding=True)
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4096,) + jnp.shape(x)), ep)
     keys = jax.random.split(jax.random.PRNGKey(1), 4096)
-    f = jax.jit(jax.vmap(lambda e, k: rollout(CAM, FACE, e, k, steps=20, settings=ServoSettings(dt=DT))))
+    f = jax.jit(
+        jax.vmap(lambda e, k: rollout(CAM, FACE, e, k, steps=20, settings=_settings(threshold=1e-10)))
+    )
     r = f(batch, keys)
-    assert r.history.error.shape == (4096, 20)
-    assert bool(jnp.all(jnp.isfinite(r.history.v)))
-    assert bool(jnp.all(r.history.error[:, -1] < r.history.error[:, 0]))
+    assert r.history.feature_error.shape == (4096, 20)
+    assert bool(jnp.all(jnp.isfinite(r.history.v_c)))
+    assert bool(jnp.all(r.history.feature_error[:, -1] < r.history.feature_error[:, 0]))
 
 
 def test_continuity_term_in_the_rollout_starts_from_zero_under_noise():
-    ep = _episode("current", rounding=True, noise=0.5)
-    settings = ServoSettings(dt=DT, continuity_rate=4.0)
-    r = rollout(CAM, FACE, ep, jax.random.PRNGKey(3), steps=3, settings=settings)
-    np.testing.assert_allclose(r.history.v[0], 0.0, atol=1e-12)  # ulps; 0.5 px noise would give ~1e-3
-    assert float(jnp.max(jnp.abs(r.history.v[1]))) > 0
+    ep = _episode("current", rounding=True, noise=0.5)._replace(mu=jnp.asarray(4.0))
+    r = rollout(CAM, FACE, ep, jax.random.PRNGKey(3), steps=3, settings=_settings(threshold=1e-10))
+    np.testing.assert_allclose(r.history.v_c[0], 0.0, atol=1e-12)  # ulps; 0.5 px noise would give ~1e-3
+    assert float(jnp.max(jnp.abs(r.history.v_c[1]))) > 0
 
 
-def _twice_the_gain(gain, settings):
+def _twice_the_gain(gain, settings, mu):
     """A user-defined control law (docs/extending.md): the IBVS law at twice the gain."""
     doubled = ibvs.Gain(2 * gain.l0, 2 * gain.linf, 2 * gain.l0_slope)
     return ibvs.ibvs_controller(doubled, rcond=settings.rcond, v_max=settings.v_max, w_max=settings.w_max)
@@ -370,10 +435,28 @@ def _twice_the_gain(gain, settings):
 def test_settings_controller_hook_replaces_the_law():
     """ServoSettings.controller builds the law from the episode's gain: the IBVS law
     at twice the gain runs exactly as the default law with the gain doubled."""
-    s = ServoSettings(dt=DT, threshold=1e-12)
+    s = _settings(threshold=1e-12)
     one = lambda ep, settings: rollout(CAM, FACE, ep, jax.random.PRNGKey(0), steps=60, settings=settings)  # noqa: E731
-    custom = one(_episode("true", gain=0.4), s._replace(controller=_twice_the_gain))
+    custom = one(_episode("true", gain=0.4), s._replace(vision=s.vision._replace(controller=_twice_the_gain)))
     doubled = one(_episode("true", gain=0.8), s)
     plain = one(_episode("true", gain=0.4), s)
     np.testing.assert_allclose(custom.history.t_w_c, doubled.history.t_w_c, rtol=0, atol=1e-14)
     assert np.abs(np.asarray(custom.history.t_w_c - plain.history.t_w_c)).max() > 1e-4
+
+
+def test_continuity_rate_is_a_per_episode_value():
+    """``mu`` is traced: one compiled rollout takes a batch of rates (and other
+    values later) without recompiling; each starts at zero twist, and a faster
+    rate leaves the continuity term sooner (a larger second twist)."""
+    f = jax.jit(jax.vmap(lambda e, k: rollout(CAM, FACE, e, k, steps=3, settings=_settings(threshold=1e-10))))
+    mus = jnp.asarray([1.0, 4.0, 16.0])
+    eps = [_episode("current")._replace(mu=m) for m in mus]
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *eps)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    r = f(batch, keys)
+    np.testing.assert_allclose(r.history.v_c[:, 0], 0.0, atol=1e-12)
+    second = np.linalg.norm(np.asarray(r.history.v_c[:, 1]), axis=-1)
+    assert second[0] < second[1] < second[2]
+    r2 = f(batch._replace(mu=mus * 2), keys)
+    assert f._cache_size() == 1  # new values, the same executable
+    assert not np.allclose(r2.history.v_c[:, 1], r.history.v_c[:, 1])

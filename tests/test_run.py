@@ -54,6 +54,8 @@ def test_jaxservo_run_converges_and_writes_its_outputs(tmp_path, capsys):
         ("kp: [1, 2, 3]\n", "kp"),
         ("ki: [1, 1, 1, 1, -1, 1]\n", "ki[4]"),
         ("depth_rule: median\n", "depth_rule"),
+        ("interaction: median\n", "interaction"),
+        ("depth_source: guess\n", "depth_source"),
         ("camera_rate: 900\n", "camera_rate"),
         ("gain: {l0: 0.1, linf: 0.5}\n", "gain.l0"),
         ("target: sphere\n", "target"),
@@ -72,3 +74,18 @@ def test_bad_run_config_names_the_field(tmp_path, capsys, yaml_text, field):
     err = capsys.readouterr().err
     assert f"'{e.value.field}'" in err and str(p) in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("rule", ["true", "current", "desired", "paper", "mean", "constant"])
+def test_legacy_depth_rule_maps_to_its_pair(tmp_path, rule):
+    """``depth_rule:`` (deprecated for one release) loads as its ``(interaction,
+    depth_source)`` pair with a FutureWarning naming both, and resolves to the
+    same config as the pair written out (so the saved config has the pair)."""
+    from jaxservo.ibvs import LEGACY_RULES
+
+    form, source = LEGACY_RULES[rule]
+    p = tmp_path / "old.yaml"
+    p.write_text(f'depth_rule: "{rule}"\n')
+    with pytest.warns(FutureWarning, match=f"interaction: {form}.*depth_source: {source}"):
+        old = cfgmod.load(RunConfig, p)
+    assert old == RunConfig(interaction=form, depth_source=source) and old.depth_rule is None

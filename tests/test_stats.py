@@ -121,12 +121,12 @@ def test_error_summary():
 
 def _episodes(n: int, converged: list[int], *, rules=("paper", "desired"), noise=(0.0, 1.0)) -> pd.DataFrame:
     """A synthetic episode table with the study's columns: one condition per
-    (depth rule, noise level, rounding), ``n`` valid starts each (plus one invalid
+    (interaction form, noise level, rounding), ``n`` valid starts each (plus one invalid
     start), the first ``converged[c % len(converged)]`` of condition c converged."""
     rng = np.random.default_rng(n)
     base = StudyConfig().conditions[0]
     conds = [
-        {**base, "depth_rule": r, "noise_px": s, "rounding": rnd}
+        {**base, "interaction": r, "noise_px": s, "rounding": rnd}
         for rnd in (True, False)
         for s in noise
         for r in rules
@@ -201,7 +201,7 @@ def test_study_figures_at_the_edges(tmp_path, n, case):
         assert ("no episode converged" in _texts(figs["success_vs_noise.png"])) == nothing
         assert _has_legend(figs["success_vs_noise.png"])
         if n in (1, 63, 1000):  # writing PNGs is the slow part: a few of the counts
-            paths = plots.study_figures(df, s, tmp_path)
+            paths = plots.study_figures(df, tmp_path)
             assert [p.name for p in paths] == list(plots.STUDY_FIGURES)
             for p in paths:
                 assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -222,7 +222,7 @@ def test_study_figures_single_condition_nan_times_and_no_valid_start(tmp_path):
         figs = plots.build_study_figures(df)
         assert "no converged episode" in _texts(figs["settling_times.png"])  # none has a time
         assert "no valid, non-zero first-image depth error" in _texts(figs["depth_error.png"])
-        assert len(plots.study_figures(df, s, tmp_path)) == 3
+        assert len(plots.study_figures(df, tmp_path)) == 3
 
         df["start_ok"] = False
         df["converged"] = False
@@ -231,4 +231,4 @@ def test_study_figures_single_condition_nan_times_and_no_valid_start(tmp_path):
         figs = plots.build_study_figures(df)
         assert "no valid start" in _texts(figs["success_vs_noise.png"])
         assert "no converged episode" in _texts(figs["settling_times.png"])
-        assert len(plots.study_figures(df, s, tmp_path)) == 3
+        assert len(plots.study_figures(df, tmp_path)) == 3

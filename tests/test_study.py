@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import time
+import warnings
 from pathlib import Path
 
-import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -19,45 +18,39 @@ from jaxservo import config as cfgmod
 from jaxservo.stats import wilson_interval
 from jaxservo.study import METRIC_DOCS, StudyConfig
 from jaxservo.study_runner import StudyError, chunk_path, merge, n_chunks, run_study
-from tests import _study_jobs
+from tests import _jobs
 
 ROOT = Path(__file__).resolve().parents[1]
-
-ROOT = Path(__file__).resolve().parents[1]
+#: The study's background jobs (tests/_jobs.py) besides the killed one.
+OTHER_JOBS = ("study-arm", "study-dev2", "study-dist")
 
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    """The camera study run in this process; the other runs are the background
-    jobs of :mod:`tests._study_jobs`."""
-    jobs = _study_jobs.start(tmp_path_factory.mktemp("study-jobs"), jax.config.jax_compilation_cache_dir)
-    tmp = tmp_path_factory.mktemp("study")
-    cfg = cfgmod.load(StudyConfig, jobs["tmp"] / "camera.yaml")
-    killed = jobs["procs"]["killed"]
-    while not list((jobs["tmp"] / "resume").glob("chunks/*.parquet")) and killed.poll() is None:
+    """The camera study run in this process, once the background job
+    ``study-killed`` has its compile in the persistent cache; the other runs are
+    the background jobs ``study-*`` (tests/_jobs.py), wanted from now on."""
+    killed = _jobs.get("study-killed").wait_started(300)
+    while not list((killed.out / "chunks").glob("*.parquet")) and killed.proc.poll() is None:
         time.sleep(0.1)  # its compile is in the persistent cache from now on
-    _study_jobs.start_arm()
-    _study_jobs.start_sharded()
+    for name in OTHER_JOBS:
+        _jobs.get(name)
+    tmp = tmp_path_factory.mktemp("study")
+    cfg = cfgmod.load(StudyConfig, killed.root / "camera.yaml")
     summary = run_study(cfg, tmp / "ref", progress=False)
     ref = pd.read_parquet(tmp / "ref" / "episodes.parquet")
-    return dict(tmp=tmp, jobs=jobs["tmp"], cfg=cfg, summary=summary, procs=jobs["procs"], ref=ref)
-
-
-def _wait(proc, log_path, timeout):
-    try:
-        proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
-    assert proc.returncode == 0, Path(log_path).read_text()[-3000:]
+    return dict(tmp=tmp, cfg=cfg, summary=summary, ref=ref)
 
 
 def test_sensitivity_config_loads_and_names_bad_fields(tmp_path):
     cfg = cfgmod.load(StudyConfig, ROOT / "configs" / "sensitivity.yaml")
-    assert len(cfg.conditions) == 32 and cfg.n_episodes == 2048
+    assert len(cfg.conditions) == 48 and cfg.n_episodes == 3072
     bad = {
         "noise_px: [0.0, -1.0]": "noise_px[1]",
         "depth_rule: [paper, guess]": "depth_rule[1]",
+        "interaction: [paper, guess]": "interaction[1]",
+        "depth_source: [true]": "depth_source[0]",
+        "{depth_rule: [paper], interaction: [mean]}": "interaction",
         "scenario: {noise_px: 1.0}": "scenario.noise_px",
         "poses: {roll_deg: [30.0, -30.0]}": "poses.roll_deg",
         "gain: [{l0: 0.1, linf: 0.5}]": "gain[0].l0",
@@ -68,9 +61,46 @@ def test_sensitivity_config_loads_and_names_bad_fields(tmp_path):
     }
     for text, field in bad.items():
         (tmp_path / "bad.yaml").write_text(text + "\n")
-        with pytest.raises(cfgmod.ConfigError) as e:
+        with pytest.raises(cfgmod.ConfigError) as e, warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # the deprecated depth_rule
             cfgmod.load(StudyConfig, tmp_path / "bad.yaml")
         assert e.value.field == field, (text, str(e.value))
+
+
+def test_factor_table_drives_the_conditions():
+    """The grid is the product of the factor table's levels (last fastest), the
+    condition arrays hold one entry per column, and the deprecated ``depth_rule``
+    list is one factor whose levels are its pairs (with a FutureWarning)."""
+    from jaxservo.ibvs import DEPTH_SOURCES, INTERACTION_FORMS, LEGACY_RULES
+    from jaxservo.study import CONDITION_COLUMNS, FACTORS, condition_arrays
+
+    cfg = StudyConfig(
+        interaction=("current", "paper"), depth_source=("true", "estimated"), noise_px=(0.0, 1.0)
+    )
+    rows = cfg.conditions
+    assert len(rows) == 8 and cfg.n_episodes == 8 * cfg.episodes_per_condition
+    assert [(r["noise_px"], r["interaction"], r["depth_source"]) for r in rows[:4]] == [
+        (0.0, "current", "true"),
+        (0.0, "current", "estimated"),
+        (0.0, "paper", "true"),
+        (0.0, "paper", "estimated"),
+    ]
+    assert set(CONDITION_COLUMNS) == set(rows[0]) and {f.name for f in FACTORS} >= {
+        "interaction",
+        "depth_source",
+    }
+    arrays = condition_arrays(cfg, np.float64)
+    assert set(arrays) == set(CONDITION_COLUMNS) and all(len(a) == 8 for a in arrays.values())
+    assert [INTERACTION_FORMS[i] for i in np.asarray(arrays["interaction"])] == [
+        r["interaction"] for r in rows
+    ]
+    assert [DEPTH_SOURCES[i] for i in np.asarray(arrays["depth_source"])] == [r["depth_source"] for r in rows]
+    with pytest.warns(FutureWarning, match="depth_rule"):
+        old = StudyConfig(depth_rule=("true", "current", "paper", "desired"))
+    old.check()
+    assert [(r["interaction"], r["depth_source"]) for r in old.conditions] == [
+        LEGACY_RULES[r] for r in ("true", "current", "paper", "desired")
+    ]
 
 
 def test_wilson_interval_known_values():
@@ -139,11 +169,11 @@ def test_ctrl_c_then_resume_gives_the_same_table(study):
 def test_kill_then_resume_gives_the_same_table(study):
     """A study process killed (SIGKILL) after it wrote two chunks resumes here from
     them (the job waits after its second chunk, so the kill is always part way)."""
-    jobs, cfg = study["jobs"], study["cfg"]
-    proc, out = study["procs"]["killed"], jobs / "resume"
+    cfg, job = study["cfg"], _jobs.get("study-killed").wait_started(300)
+    proc, out = job.proc, job.out
     deadline = time.time() + 300
     while len(list(out.glob("chunks/*.parquet"))) < 2:
-        assert proc.poll() is None and time.time() < deadline, (jobs / "killed.log").read_text()[-3000:]
+        assert proc.poll() is None and time.time() < deadline, job.tail()
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -163,22 +193,19 @@ def test_another_study_in_the_same_folder_is_refused(study):
 
 @pytest.mark.timeout(400)
 def test_two_host_devices_give_the_same_table(study):
-    tmp = study["jobs"]
-    _wait(study["procs"]["dev2"], tmp / "dev2.log", 360)
-    assert "2 device(s) x 1 process(es)" in (tmp / "dev2.log").read_text()
+    job = _jobs.get("study-dev2").wait(360)
+    assert "2 device(s) x 1 process(es)" in job.log.read_text()
     pd.testing.assert_frame_equal(
-        pd.read_parquet(tmp / "dev2" / "episodes.parquet"), study["ref"], check_exact=True
+        pd.read_parquet(job.out / "episodes.parquet"), study["ref"], check_exact=True
     )
 
 
 @pytest.mark.timeout(400)
 def test_two_distributed_processes_give_the_same_table(study):
-    tmp = study["jobs"]
-    for i in (0, 1):
-        _wait(study["procs"][f"dist{i}"], tmp / f"dist{i}.log", 360)
-    assert "1 device(s) x 2 process(es)" in (tmp / "dist0.log").read_text()
+    job = _jobs.get("study-dist").wait(360)
+    assert "1 device(s) x 2 process(es)" in job.logs[0].read_text()
     pd.testing.assert_frame_equal(
-        pd.read_parquet(tmp / "dist" / "episodes.parquet"), study["ref"], check_exact=True
+        pd.read_parquet(job.out / "episodes.parquet"), study["ref"], check_exact=True
     )
 
 
@@ -187,16 +214,14 @@ def test_arm_backend_agrees_with_the_camera_at_the_start(study):
     """The arm study (its own process) starts from the same sampled poses, reached
     by IK: its first images and depth estimates equal the free camera's, and its
     arm-only columns are filled."""
-    tmp = study["jobs"]
-    _wait(study["procs"]["arm"], tmp / "arm.log", 480)
-    arm = pd.read_parquet(tmp / "arm" / "episodes.parquet")
+    arm = pd.read_parquet(_jobs.get("study-arm").wait(480).out / "episodes.parquet")
     assert len(arm) == 8 and arm["start_ok"].all()
     cam = study["ref"]
     cam = cam[
         (cam["noise_px"] == 0)
         & (cam["side_error"] == 0)
         & (cam["hand_eye_deg"] == 0)
-        & (cam["depth_rule"] == "current")
+        & (cam["interaction"] == "current")
     ]
     cam = cam.set_index("pose").loc[arm["pose"]]
     np.testing.assert_allclose(arm["initial_pixel_error_px"], cam["initial_pixel_error_px"], atol=1e-5)
@@ -210,7 +235,7 @@ def test_arm_backend_agrees_with_the_camera_at_the_start(study):
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_shipped_sensitivity_study_end_to_end(tmp_path):
-    """``jaxservo study configs/sensitivity.yaml`` (2048 episodes): the table, the
+    """``jaxservo study configs/sensitivity.yaml`` (3072 episodes): the table, the
     summary and the plots; with exact pixels and true depths every start converges."""
     from jaxservo.cli import main
 
@@ -219,10 +244,10 @@ def test_shipped_sensitivity_study_end_to_end(tmp_path):
         == 0
     )
     df = pd.read_parquet(tmp_path / "episodes.parquet")
-    assert len(df) == 2048
+    assert len(df) == 3072
     s = pd.read_csv(tmp_path / "summary.csv")
-    assert len(s) == 32
-    exact = s[(s["noise_px"] == 0) & (~s["rounding"]) & (s["depth_rule"] == "true")]
+    assert len(s) == 48
+    exact = s[(s["noise_px"] == 0) & (~s["rounding"]) & (s["depth_source"] == "true")]
     assert (exact["success_rate"] == 1.0).all()
     for f in ("success_vs_noise.png", "depth_error.png", "settling_times.png"):
         assert (tmp_path / f).stat().st_size > 10_000

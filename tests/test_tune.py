@@ -24,8 +24,8 @@ from jaxservo.tune import (
     param_names,
     tuned_scenario,
 )
-from jaxservo.tune_runner import _compiled, run_tune, setup
-from tests import _tune_jobs
+from jaxservo.tune_runner import compiled, run_tune, setup
+from tests import _jobs
 from tests._tune_configs import CAMERA, with_fixed_poses
 
 #: Relative agreement the issue asks of the gradient and central differences (float64).
@@ -113,15 +113,15 @@ def test_gradient_matches_finite_differences_and_forward_mode(cam):
     episode by episode, with forward mode (jax.jacfwd, a background process)."""
     cfg, sc, batch = cam
     th = jnp.asarray(initial_params(cfg))
-    ev = _compiled(cfg)[0](sc, th, batch)
+    ev = compiled(cfg).grad(sc, th, batch)
     assert bool(ev.used.all()) and np.all(np.isfinite(np.asarray(ev.grads)))
-    terms_fn = _compiled(cfg)[1]  # the forward batch the command evaluates with (one compile)
+    terms_fn = compiled(cfg).terms  # the forward batch the command evaluates with (one compile)
     f = lambda th: jnp.mean(terms_fn(sc, th, batch).loss)  # noqa: E731
     h = 1e-5
     fd = np.asarray([(f(th.at[i].add(h)) - f(th.at[i].add(-h))) / (2 * h) for i in range(th.shape[0])])
     assert abs(float(ev.loss) - float(f(th))) < 1e-12
     assert _rel(ev.grad, fd) < FD_RTOL, (ev.grad, fd)
-    res = _tune_jobs.result("fwd")  # the same config with gradient: forward, in its own process
+    res = _jobs.get("tune-fwd").json()  # the same config with gradient: forward, in its own process
     assert res["x64"] and all(res["used"])
     assert _rel(res["grads"], ev.grads) < MODE_RTOL
 
@@ -132,7 +132,7 @@ def test_rounding_passes_a_straight_through_gradient(cam):
     pixels' gradient (rounding moves each measurement by at most half a pixel)."""
     cfg, sc, batch = cam
     th = jnp.asarray(initial_params(cfg))
-    grad_fn = _compiled(cfg)[0]
+    grad_fn = compiled(cfg).grad
     rounded = batch._replace(
         episodes=batch.episodes._replace(rounding=jnp.ones_like(batch.episodes.rounding))
     )
@@ -147,7 +147,7 @@ def test_non_finite_episode_is_masked_and_reported(cam):
     the mean and the gradient, which equal those of the other episodes."""
     cfg, sc, batch = cam
     th = jnp.asarray(initial_params(cfg))
-    grad_fn = _compiled(cfg)[0]
+    grad_fn = compiled(cfg).grad
     ev = grad_fn(sc, th, batch)
     bad = batch._replace(episodes=batch.episodes._replace(t_w_c=batch.episodes.t_w_c.at[1].set(jnp.nan)))
     ev_bad = grad_fn(sc, th, bad)
@@ -214,10 +214,10 @@ def test_float32_gradient_matches_float64(cam):
     float32 gradients were off by 80-100 % while the losses agreed to 1e-5: the
     P3P derivative near fronto-parallel views; TuneConfig refuses that combination.)"""
     cfg, sc, batch = cam
-    res = _tune_jobs.result("f32")
+    res = _jobs.get("tune-f32").json()
     assert res["dtype"] == "float32" and not res["x64"]
     assert all(res["used"]) and np.all(np.isfinite(res["grads"]))
-    ev = _compiled(cfg)[0](sc, jnp.asarray(initial_params(cfg)), with_fixed_poses(sc, batch))
+    ev = compiled(cfg).grad(sc, jnp.asarray(initial_params(cfg)), with_fixed_poses(sc, batch))
     np.testing.assert_allclose(res["losses"], ev.terms.loss, rtol=F32_LOSS_RTOL)
     for g32, g64 in zip(res["grads"], np.asarray(ev.grads), strict=True):
         assert _rel(g32, g64) < F32_RTOL, (g32, g64)
@@ -228,7 +228,7 @@ def test_arm_gradient_matches_finite_differences():
     """Through the MJX arm (0.5 s at 1 kHz, two episodes, float64): the
     reverse-mode gradient with per-frame remat with respect to the vision gain and
     the PI scale factors agrees with central differences."""
-    res = _tune_jobs.result("arm")
+    res = _jobs.get("tune-arm").json()
     assert res["x64"] and all(res["used"])
     assert _rel(res["grad"], res["fd"]) < FD_RTOL, (res["grad"], res["fd"])
     assert all(abs(g) > 0 for g in res["grad"])  # every parameter moves the loss

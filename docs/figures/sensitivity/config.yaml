@@ -19,7 +19,9 @@ scenario:
   camera_rate: 30.0
   physics_dt: 0.001
   latency_frames: 0
-  depth_rule: paper
+  interaction: paper
+  depth_source: estimated
+  depth_rule: null
   depth_method: paper
   rounding: true
   noise_px: 0.0
@@ -69,11 +71,14 @@ noise_px:
 - 0.5
 - 1.0
 - 2.0
-depth_rule:
-- 'true'
+interaction:
 - current
 - paper
 - desired
+depth_source:
+- 'true'
+- estimated
+depth_rule: null
 gain:
 - l0: 0.5
   linf: 0.5

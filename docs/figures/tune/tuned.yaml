@@ -16,7 +16,9 @@ duration: 15.0
 camera_rate: 30.0
 physics_dt: 0.001
 latency_frames: 0
-depth_rule: paper
+interaction: paper
+depth_source: estimated
+depth_rule: null
 depth_method: paper
 rounding: true
 noise_px: 0.0

@@ -1,0 +1,301 @@
+"""The vision law both simulators run: from the image of the target to the
+commanded camera twist (docs/model.md section 2).
+
+Each camera frame:
+
+1. :func:`measure` projects the target's world points from the true camera
+   pose ``T_w_c`` (rounding and Gaussian noise as the episode says);
+2. :func:`vision_step` takes the image the controller sees (this frame's, or
+   the previous one's with ``episode.latency``), estimates the depths with
+   :func:`jaxservo.depth_from_face` under the controller's camera and face
+   models, builds ``L_hat`` of the episode's interaction form at the depths of
+   its depth source (:func:`jaxservo.ibvs.interaction_estimate`) and returns
+   the controller's twist ``v_c`` (:func:`jaxservo.ibvs.make_controller`).
+
+The free camera (:mod:`jaxservo.sim_camera`) applies ``v_c`` to its pose; the
+arm (:mod:`jaxservo.sim_arm`) turns it into joint velocities. Both record the
+same per-frame quantities under the same names (:data:`FRAME_FIELDS`).
+
+The episode fields the law reads are named the same in
+:class:`jaxservo.Episode` and :class:`jaxservo.ArmEpisode` (:data:`LAW_FIELDS`).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import warnings
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
+from jaxservo.depth import depth_from_face
+from jaxservo.ibvs import (
+    ControllerFactory,
+    depths_of,
+    form_index,
+    interaction_estimate,
+    make_controller,
+    rule_indices,
+    source_index,
+)
+from jaxservo.transforms import Pose, world_to_camera
+
+Array = jax.Array
+
+#: The camera of normalized coordinates (``fx = fy = 1``, ``cx = cy = 0``): with
+#: it, "pixels" are the normalized image coordinates ``(X, Y) = (x / z, y / z)``.
+UNIT_CAMERA = Camera(1.0, 1.0, 0.0, 0.0)
+
+#: The episode fields the vision law reads, in both simulators' episodes.
+LAW_FIELDS = (
+    "uv_star",
+    "z_star",
+    "gain",
+    "interaction",
+    "depth_source",
+    "mu",
+    "noise_px",
+    "rounding",
+    "z_const",
+    "latency",
+    "camera_model",
+    "face_model",
+)
+
+
+#: The vision-law fields both episodes declare after their own required
+#: fields, with their defaults (ViSP's CURRENT, no continuity term, exact
+#: pixels, ``z_const`` the mean desired depth, no latency).
+LAW_DEFAULTS = {
+    "interaction": "current",
+    "depth_source": "true",
+    "mu": None,
+    "noise_px": 0.0,
+    "rounding": False,
+    "z_const": None,
+    "latency": None,
+}
+
+
+def episode_base(name: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> type:
+    """The NamedTuple base of an episode type: its ``required`` fields, then
+    :data:`LAW_DEFAULTS`, then its ``optional`` fields (default None)."""
+    fields = required + tuple(LAW_DEFAULTS) + optional
+    defaults = tuple(LAW_DEFAULTS.values()) + (None,) * len(optional)
+    return collections.namedtuple(name, fields, defaults=defaults)
+
+
+class VisionSettings(NamedTuple):
+    """Settings of the vision law (static: they shape the compiled program),
+    nested in :class:`jaxservo.ServoSettings` and :class:`jaxservo.ArmSettings`.
+
+    Attributes:
+      rate: camera rate [Hz] (the free camera steps at ``1 / rate``; on the arm
+        a frame is ``round(1 / (rate dt))`` physics steps).
+      threshold: the twist is zero from the first frame whose squared feature
+        error ``sum(e^2)`` (normalized coordinates) is below it (0: never).
+      settle_px: settling band [px] on the largest vertex pixel error.
+      rcond: relative singular-value threshold of the pseudo-inverse.
+      v_max, w_max: twist saturation [m/s], [rad/s] (uniform scaling).
+      pinv_method: ``"svd"`` (ViSP's thresholded SVD) or ``"normal"`` (normal
+        equations, ~4x cheaper; see :func:`jaxservo.ibvs.pinv_apply`).
+      depth_method: :func:`jaxservo.depth_from_face` method of the estimated
+        depths: ``"paper"`` (the paper's two triplets, ~10x cheaper) or
+        ``"refine"`` (least squares over the six distances, more accurate).
+      controller: ``None`` (:func:`jaxservo.ibvs_controller` with the settings
+        above), or a :class:`jaxservo.ibvs.ControllerFactory` ``(gain,
+        settings, mu) -> Controller`` (see ``docs/extending.md``).
+    """
+
+    rate: float = 30.0
+    threshold: float = 0.0
+    settle_px: float = 1.0
+    rcond: float = 1e-6
+    v_max: float = 0.25
+    w_max: float = math.radians(30.0)
+    pinv_method: str = "svd"
+    depth_method: str = "paper"
+    controller: ControllerFactory | None = None
+
+
+class Measurement(NamedTuple):
+    """One image of the target's four vertices."""
+
+    uv: Array  # (4, 2) measured pixels (rounded and noisy as the episode says)
+    uv_exact: Array  # (4, 2) the exact projection [px]
+    z_true: Array  # (4,) true depths [m]
+    visible: Array  # () all four vertices inside the image (in front, for normalized coordinates)
+
+
+def measure(camera: Camera | None, p_w: Array, T_w_c: Pose, episode, key: Array) -> Measurement:
+    """The image of the world points ``p_w`` (4, 3) [m] from the camera pose
+    ``T_w_c``, rounded if ``episode.rounding``, with Gaussian noise of
+    ``episode.noise_px`` [px] drawn from ``key``. ``camera=None`` measures
+    normalized coordinates (:data:`UNIT_CAMERA`; visible means in front)."""
+    p_c = world_to_camera(T_w_c, p_w)
+    uv_exact = project(UNIT_CAMERA if camera is None else camera, p_c)
+    uv = jnp.where(episode.rounding, quantize(uv_exact), uv_exact)
+    uv = pixel_noise(key, uv, episode.noise_px)
+    visible = jnp.all(p_c[:, 2] >= 1e-3) if camera is None else jnp.all(in_view(camera, p_c))
+    return Measurement(uv, uv_exact, p_c[:, 2], visible)
+
+
+def pixel_error(uv: Array, uv_star: Array) -> Array:
+    """Largest vertex distance ``max_i |uv_i - uv*_i|`` [px] over the last-but-one
+    axis (``uv`` (..., 4, 2), ``uv_star`` (4, 2))."""
+    d = uv - jnp.reshape(uv_star, (1,) * (jnp.ndim(uv) - 2) + (4, 2))
+    return jnp.max(jnp.sqrt(jnp.sum(d * d, axis=-1)), axis=-1)
+
+
+def settling(pixel_error: Array, band: float, frame_dt: float) -> tuple[Array, Array]:
+    """``(settled, settling_time [s])``: the error (F,) ends inside ``band`` and the
+    time from which it stays there (``inf`` if it does not end inside)."""
+    idx = jnp.arange(1, pixel_error.shape[0] + 1)
+    last_out = jnp.max(jnp.where(pixel_error > band, idx, 0))
+    settled = pixel_error[-1] <= band
+    return settled, jnp.where(settled, last_out * frame_dt, jnp.inf)
+
+
+class VisionState(NamedTuple):
+    """The vision law's state between frames."""
+
+    ctrl: Any  # the controller's state
+    uv_held: Array  # (4, 2) the previous frame's image (for the one-frame latency)
+    z_held: Array  # (4,) its true depths [m]
+    L_first: Array  # (8, 6) the first frame's L(s, Z) (the ``constant`` form)
+    done: Array  # () bool, the feature error fell below the threshold
+
+
+class LawOutput(NamedTuple):
+    """What the vision law produced in one frame."""
+
+    v_c: Array  # (6,) commanded camera twist (camera frame) [m/s, rad/s]
+    feature_error: Array  # () squared feature error |e|^2 of this frame's image
+    z_est: Array  # (4,) depths used where the estimate is (the estimate, or z_star) [m]
+    z_true: Array  # (4,) true depths of the image the law used [m]
+    z_valid: Array  # () the depth solver's valid flag
+
+
+#: The per-frame records both histories hold under these names (F frames
+#: leading; see :func:`frame_record`), and what each is.
+FRAME_DOCS = {
+    "t": "(F,) time of the frame's start [s]",
+    "uv": "(F, 4, 2) measured pixels (rounded and noisy as the episode says)",
+    "uv_exact": "(F, 4, 2) the exact image (no rounding, no noise) [px]",
+    "pixel_error": "(F,) largest vertex distance |uv - uv*| [px]",
+    "true_pixel_error": "(F,) the same for the exact image [px]",
+    "v_c": "(F, 6) commanded camera twist (camera frame) [m/s, rad/s]",
+    "feature_error": "(F,) squared feature error |e|^2 of the frame's image (normalized coordinates)",
+    "z_est": "(F, 4) depths used where the estimate is: the solver's, or z_star where invalid [m]",
+    "z_true": "(F, 4) true depths of the image the controller used [m]",
+    "z_valid": "(F,) the depth solver's valid flag",
+    "visible": "(F,) all four vertices inside the image",
+}
+FRAME_FIELDS = tuple(FRAME_DOCS)
+
+
+def history_base(name: str, own: dict[str, str]) -> type:
+    """The NamedTuple base of a history type: :data:`FRAME_FIELDS`, then its
+    ``own`` fields (name -> description)."""
+    return collections.namedtuple(name, FRAME_FIELDS + tuple(own))
+
+
+def history_doc(summary: str, own: dict[str, str]) -> str:
+    """A history's docstring: ``summary`` and every field with its description."""
+    lines = [f"  {k}: {v}" for k, v in {**FRAME_DOCS, **own}.items()]
+    return summary + "\n\nAttributes:\n" + "\n".join(lines) + "\n"
+
+
+def frame_record(t: Array, m: Measurement, out: LawOutput, uv_star: Array) -> dict:
+    """The :data:`FRAME_FIELDS` of one frame starting at ``t`` [s], as keywords of a
+    history record."""
+    return dict(
+        t=t,
+        uv=m.uv,
+        uv_exact=m.uv_exact,
+        pixel_error=pixel_error(m.uv, uv_star),
+        true_pixel_error=pixel_error(m.uv_exact, uv_star),
+        v_c=out.v_c,
+        feature_error=out.feature_error,
+        z_est=out.z_est,
+        z_true=out.z_true,
+        z_valid=out.z_valid,
+        visible=m.visible,
+    )
+
+
+def _model(episode) -> tuple[Camera, Array, Array]:
+    cam = episode.camera_model
+    z_const = jnp.mean(episode.z_star) if episode.z_const is None else episode.z_const
+    return cam, normalize(cam, episode.uv_star), z_const
+
+
+def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: Array | None):
+    """``(e (8,), L_hat (8, 6), L(s, Z) (8, 6), z_est (4,), valid)`` of an image under
+    the controller's model."""
+    cam, xy_star, z_const = _model(episode)
+    est = depth_from_face(cam, uv, episode.face_model, method=settings.depth_method)
+    z_est = jnp.where(est.valid, est.z, episode.z_star)
+    xy = normalize(cam, uv)
+    Z = depths_of(episode.depth_source, z_true=z_true, z_est=z_est, z_const=z_const)
+    L_now = interaction_estimate("current", xy, xy_star, Z, episode.z_star)
+    L_hat = interaction_estimate(episode.interaction, xy, xy_star, Z, episode.z_star, L_first)
+    return (xy - xy_star).reshape(-1), L_hat, L_now, z_est, est.valid
+
+
+def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:
+    """The law's state from the first frame's image ``uv0`` (4, 2) and true depths
+    ``z0`` (4,): the controller starts from it (so that with the continuity term
+    the first twist is exactly zero), and the ``constant`` form keeps its ``L``."""
+    e, L_hat, L0, _, _ = _law(episode, settings, uv0, z0, None)
+    ctrl = make_controller(episode.gain, settings, episode.mu)
+    return VisionState(ctrl.init(L_hat, e), uv0, z0, L0, jnp.zeros((), bool))
+
+
+def vision_step(
+    episode, settings: VisionSettings, state: VisionState, uv: Array, z_true: Array, dt: float
+) -> tuple[LawOutput, VisionState]:
+    """One frame of the law from this frame's image ``uv`` (4, 2) and its true depths
+    ``z_true`` (4,); ``dt`` [s] is the frame period. With ``episode.latency`` the
+    controller acts on the previous frame's image. The twist is zero once the
+    squared feature error of this frame's image falls below ``settings.threshold``."""
+    latency = jnp.zeros((), bool) if episode.latency is None else episode.latency
+    uv_used = jnp.where(latency, state.uv_held, uv)
+    z_used = jnp.where(latency, state.z_held, z_true)
+    cam, xy_star, _ = _model(episode)
+    e_now = (normalize(cam, uv) - xy_star).reshape(-1)
+    err = jnp.sum(e_now * e_now)
+    done = state.done | (err < settings.threshold)
+    e, L_hat, _, z_est, valid = _law(episode, settings, uv_used, z_used, state.L_first)
+    v_c, ctrl = make_controller(episode.gain, settings, episode.mu).step(L_hat, e, state.ctrl, dt)
+    v_c = jnp.where(done, jnp.zeros_like(v_c), v_c)
+    out = LawOutput(v_c, err, z_est, z_used, valid)
+    return out, VisionState(ctrl, uv, z_true, state.L_first, done)
+
+
+def episode_fields(fields: tuple[str, ...], args: tuple, kw: dict) -> dict:
+    """The keywords of an episode constructor's ``args`` (in ``fields`` order) and
+    ``kw``, with names resolved: ``interaction`` and
+    ``depth_source`` given by name become indices (int32), and the deprecated
+    ``rule=`` (a legacy name or index, :data:`jaxservo.ibvs.LEGACY_RULES`)
+    becomes that pair (with a ``DeprecationWarning``)."""
+    kw = {**dict(zip(fields, args, strict=False)), **kw}
+    if "rule" in kw:
+        rule = kw.pop("rule")
+        warnings.warn(
+            "the episode's 'rule' is deprecated: give 'interaction' and 'depth_source'"
+            " (docs/model.md section 2 maps each old name)",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        if "interaction" in kw or "depth_source" in kw:
+            raise ValueError("give either 'rule' (deprecated) or 'interaction' and 'depth_source'")
+        kw["interaction"], kw["depth_source"] = rule_indices(rule)
+    if isinstance(kw.get("interaction"), str):
+        kw["interaction"] = form_index(kw["interaction"])
+    if isinstance(kw.get("depth_source"), str):
+        kw["depth_source"] = source_index(kw["depth_source"])
+    return kw
