@@ -17,7 +17,9 @@ scenario:
   camera_rate: 30.0
   physics_dt: 0.001
   latency_frames: 0
-  depth_rule: paper
+  interaction: paper
+  depth_source: estimated
+  depth_rule: null
   depth_method: paper
   rounding: true
   noise_px: 0.0
