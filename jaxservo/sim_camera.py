@@ -228,7 +228,14 @@ def rollout(
     (_, state), hist = jax.lax.scan(step, (T0, state0), (keys, jnp.arange(steps)))
     first = jnp.where(state.done, jnp.sum(hist.active.astype(jnp.int32)), steps)
     settled, t_settle = vl.settling(hist.pixel_error, law.settle_px, dt)
-    return Rollout(hist, hist.pixel_error[-1], settled, t_settle, state.done, first)
+    return Rollout(
+        history=hist,
+        final_pixel_error=hist.pixel_error[-1],
+        settled=settled,
+        settling_time=t_settle,
+        converged=state.done,
+        converged_step=first,
+    )
 
 
 def visp_episode(

@@ -386,7 +386,16 @@ def episode_loss(cfg: TuneConfig, sc: Scenario, theta: Array, episode, key: Arra
     image = dt * jnp.sum(_image_excess(cam, uv, lc.image_margin_px))
     loss = feature + lc.velocity_weight * velocity + lc.image_weight * image + lc.torque_weight * torque
     settled, t_settle = settling(true_err, s.settle_px, dt)
-    return LossTerms(loss, feature, velocity, image, torque, settled, t_settle, true_err[-1])
+    return LossTerms(
+        loss=loss,
+        feature=feature,
+        velocity=velocity,
+        image=image,
+        torque=torque,
+        settled=settled,
+        settling_time=t_settle,
+        final_error_px=true_err[-1],
+    )
 
 
 def batch_terms(cfg: TuneConfig, sc: Scenario, theta: Array, batch: Scenarios) -> LossTerms:
@@ -432,4 +441,4 @@ def loss_and_grad(cfg: TuneConfig, sc: Scenario, theta: Array, batch: Scenarios)
         per = jax.jacfwd(one, has_aux=True)
         grads, terms = jax.vmap(per, in_axes=(None, 0, 0))(theta, batch.episodes, batch.keys)
     loss, grad, used = masked_mean(terms.loss, grads, batch.ok)
-    return Evaluation(loss, grad, used, terms, grads)
+    return Evaluation(loss=loss, grad=grad, used=used, terms=terms, grads=grads)

@@ -140,7 +140,7 @@ def measure(camera: Camera | None, p_w: Array, T_w_c: Pose, episode, key: Array)
     uv = jnp.where(episode.rounding, quantize(uv_exact), uv_exact)
     uv = pixel_noise(key, uv, episode.noise_px)
     visible = jnp.all(p_c[:, 2] >= 1e-3) if camera is None else jnp.all(in_view(camera, p_c))
-    return Measurement(uv, uv_exact, p_c[:, 2], visible)
+    return Measurement(uv=uv, uv_exact=uv_exact, z_true=p_c[:, 2], visible=visible)
 
 
 def pixel_error(uv: Array, uv_star: Array) -> Array:
@@ -252,7 +252,7 @@ def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> Vis
     the first twist is exactly zero), and the ``constant`` form keeps its ``L``."""
     e, L_hat, L0, _, _ = _law(episode, settings, uv0, z0, None)
     ctrl = make_controller(episode.gain, settings, episode.mu)
-    return VisionState(ctrl.init(L_hat, e), uv0, z0, L0, jnp.zeros((), bool))
+    return VisionState(ctrl=ctrl.init(L_hat, e), uv_held=uv0, z_held=z0, L_first=L0, done=jnp.zeros((), bool))
 
 
 def vision_step(
@@ -272,8 +272,8 @@ def vision_step(
     e, L_hat, _, z_est, valid = _law(episode, settings, uv_used, z_used, state.L_first)
     v_c, ctrl = make_controller(episode.gain, settings, episode.mu).step(L_hat, e, state.ctrl, dt)
     v_c = jnp.where(done, jnp.zeros_like(v_c), v_c)
-    out = LawOutput(v_c, err, z_est, z_used, valid)
-    return out, VisionState(ctrl, uv, z_true, state.L_first, done)
+    out = LawOutput(v_c=v_c, feature_error=err, z_est=z_est, z_true=z_used, z_valid=valid)
+    return out, VisionState(ctrl=ctrl, uv_held=uv, z_held=z_true, L_first=state.L_first, done=done)
 
 
 def episode_fields(fields: tuple[str, ...], args: tuple, kw: dict) -> dict:

@@ -51,7 +51,7 @@ def tutorial():
             None, target, e, jax.random.key(0), steps=ITERATIONS, settings=_tutorial_settings()
         )
     )
-    return ep, jax.tree.map(np.asarray, f(ep))
+    return ep, jax.tree.map(np.asarray, f(ep)), f
 
 
 def _visp_loop(cMo: np.ndarray, cdMo: np.ndarray, oP: np.ndarray):
@@ -81,7 +81,7 @@ def _visp_loop(cMo: np.ndarray, cdMo: np.ndarray, oP: np.ndarray):
 
 
 def test_features_are_the_ones_visp_prints(tutorial):
-    ep, r = tutorial
+    ep, r, _ = tutorial
     h = r.history
     for i, (x, y, Z) in enumerate(VISP_INITIAL_XYZ):
         np.testing.assert_allclose(h.uv[0, LABEL[i]], (x, y), rtol=1e-5, atol=1e-6)
@@ -93,7 +93,7 @@ def test_features_are_the_ones_visp_prints(tutorial):
 def test_every_iteration_matches_the_visp_loop(tutorial):
     """150 iterations, all active (no stop), each twist that of the transcription
     to 1e-10 (float64), the final camera pose to 1e-10 m and rad."""
-    _, r = tutorial
+    _, r, _ = tutorial
     v_visp, wMc = _visp_loop(_homogeneous(*CMO), _homogeneous(*CDMO), np.asarray(OP))
     h = r.history
     assert h.v_c.shape == (ITERATIONS, 6) and bool(h.active.all()) and not bool(r.converged)
@@ -107,9 +107,38 @@ def test_the_error_decays_at_the_gain_rate(tutorial):
     contracts by (1 - lambda dt) per iteration (first order), so |e|^2 by its
     square; over the 150 iterations (6 s) |e|^2 falls by about (1 - lambda dt)^298,
     within a factor of 2 (the start is far from the goal, where L changes)."""
-    _, r = tutorial
+    _, r, _ = tutorial
     err = r.history.feature_error
     ratio = err[101:150] / err[100:149]
     np.testing.assert_allclose(ratio, (1 - LAMBDA * DT) ** 2, rtol=2e-3)
     overall = err[-1] / err[0]
     assert 0.5 < overall / (1 - LAMBDA * DT) ** (2 * (ITERATIONS - 1)) < 2.0
+
+
+def test_other_forms_run_in_the_same_program(tutorial):
+    """The form is a traced value: the ``constant`` form (the first frame's
+    ``L(s(0), Z(0))``, held) and ViSP's DESIRED run through the same compiled
+    rollout. Each twist is ``-lambda pinv(L) e`` with that matrix (closed form,
+    NumPy), and the first ``constant`` twist is the ``current`` one."""
+    ep, r, f = tutorial
+    h0 = r.history
+    xy0, z0 = h0.uv[0], h0.z_true[0]
+    xs = np.asarray(ep.uv_star)
+
+    def L(xy, z):
+        x, y = xy[:, 0], xy[:, 1]
+        out = np.zeros((8, 6))
+        out[0::2] = np.c_[-1 / z, 0 * z, x / z, x * y, -(1 + x * x), y]
+        out[1::2] = np.c_[0 * z, -1 / z, y / z, 1 + y * y, -x * y, -x]
+        return out
+
+    for form, matrix in (("constant", L(xy0, z0)), ("desired", L(xs, np.asarray(ep.z_star)))):
+        h = jax.tree.map(np.asarray, f(ep._replace(interaction=js.ibvs.form_index(form)))).history
+        for k in (0, 40, 149):
+            e = (h.uv[k] - xs).reshape(-1)
+            v = -LAMBDA * np.linalg.pinv(matrix, rcond=1e-6) @ e
+            v = v / max(1.0, np.max(np.abs(v) / np.r_[[1.0] * 3, [np.pi / 2] * 3]))
+            np.testing.assert_allclose(h.v_c[k], v, atol=1e-10)
+        if form == "constant":
+            np.testing.assert_allclose(h.v_c[0], h0.v_c[0], atol=1e-12)
+    assert f._cache_size() == 1
