@@ -27,7 +27,7 @@ from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik
 from jaxservo.camera import Camera, in_view, project, quantize
 from jaxservo.config import ConfigError, Note, Seed, require
 from jaxservo.geometry import Target
-from jaxservo.ibvs import DEPTH_RULES, DEPTH_SOURCES, INTERACTION_FORMS, LEGACY_RULES, Gain, rule_pair
+from jaxservo.ibvs import DEPTH_RULES, LEGACY_RULES, Gain, form_index, rule_pair, source_index
 from jaxservo.joint_control import PIGains
 from jaxservo.sim_arm import ArmEpisode, ArmRollout, ArmSettings, rollout
 from jaxservo.sim_camera import Episode
@@ -241,9 +241,9 @@ def camera_episode(sc: Scenario, T_w_c: Pose) -> Episode:
     )
 
 
-#: The rules ``compare_rules`` runs the scenario's episode under, labelled
-#: ``interaction/depth_source``: the six legacy rules' pairs.
-COMPARED_RULES = tuple(f"{f}/{s}" for f, s in LEGACY_RULES.values())
+#: The ``(interaction, depth_source)`` pairs ``compare_rules`` runs the
+#: scenario's episode under: the six legacy rules' pairs.
+COMPARED_RULES = tuple(LEGACY_RULES.values())
 
 
 def rule_label(interaction: str, depth_source: str) -> str:
@@ -426,13 +426,13 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     settings = cfg.settings()
     frames = cfg.frames(sc.arm)
     n = settings.steps_per_frame(sc.arm.dt)
-    own = rule_label(cfg.interaction, cfg.depth_source)
-    rules = COMPARED_RULES + ((own,) if own not in COMPARED_RULES else ()) if cfg.compare_rules else (own,)
-    pairs = [r.split("/") for r in rules]
+    own = (cfg.interaction, cfg.depth_source)
+    pairs = COMPARED_RULES + ((own,) if own not in COMPARED_RULES else ()) if cfg.compare_rules else (own,)
+    rules = [rule_label(*p) for p in pairs]
     eps = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(rules),) + jnp.shape(x)), sc.episode)
     eps = eps._replace(
-        interaction=jnp.asarray([INTERACTION_FORMS.index(f) for f, _ in pairs], jnp.int32),
-        depth_source=jnp.asarray([DEPTH_SOURCES.index(s) for _, s in pairs], jnp.int32),
+        interaction=jnp.stack([form_index(f) for f, _ in pairs]),
+        depth_source=jnp.stack([source_index(s) for _, s in pairs]),
     )
     key = jax.random.key(cfg.seed)
     keys = jax.vmap(lambda _: key)(jnp.arange(len(rules)))  # the same noise for every rule
@@ -445,7 +445,7 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     t3 = time.perf_counter()
     progress(f"ran {len(rules) * frames * n} physics steps in {t3 - t2:.2f} s")
     pick = lambda i: jax.tree.map(lambda x: x[i], out)
-    main = pick(rules.index(own))
+    main = pick(pairs.index(own))
     summary = {
         "scenario": {
             "camera_rate_effective_hz": 1.0 / (n * sc.arm.dt),

@@ -41,13 +41,13 @@ from jaxservo.arm import (
 )
 from jaxservo.geometry import Target
 from jaxservo.joint_control import PIGains, PIState, pi_init, pi_torque
-from jaxservo.sim_camera import check_episode
 from jaxservo.transforms import Pose
 from jaxservo.vision_law import (
     LawOutput,
     Measurement,
     VisionSettings,
     VisionState,
+    check_episode,
     episode_base,
     episode_fields,
     frame_record,

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo import vision_law as vl
-from jaxservo._checks import check_face_points, check_positive_int, check_shape
+from jaxservo._checks import check_face_points, check_positive_int
 from jaxservo.camera import Camera, project
 from jaxservo.geometry import Rectangle, Target
 from jaxservo.ibvs import Gain, constant_gain
@@ -132,20 +132,6 @@ VISP = ServoSettings(
 )
 
 
-def check_episode(where: str, episode) -> None:
-    """Trace-time shape checks of an :class:`Episode` (or
-    :class:`jaxservo.ArmEpisode`): poses (3, 3) and (3,), ``uv_star`` (4, 2),
-    ``z_star`` (4,), ``interaction`` and ``depth_source`` (); the optional fields where given."""
-    for name in ("R_w_c", "R_w_o", "R_c_m", "R_f_c_model"):
-        check_shape(where, f"episode.{name}", getattr(episode, name, None), (3, 3))
-    for name in ("t_w_c", "t_w_o", "t_c_m", "t_f_c_model"):
-        check_shape(where, f"episode.{name}", getattr(episode, name, None), (3,))
-    check_shape(where, "episode.uv_star", episode.uv_star, (4, 2))
-    check_shape(where, "episode.z_star", episode.z_star, (4,))
-    check_shape(where, "episode.interaction", episode.interaction, ())
-    check_shape(where, "episode.depth_source", episode.depth_source, ())
-
-
 class Rollout(NamedTuple):
     """A free-camera rollout; ``settled``, ``settling_time`` and
     ``final_pixel_error`` mean the same as in :class:`jaxservo.ArmRollout`."""
@@ -180,12 +166,12 @@ def rollout(
     is not valid, the desired depths are used.
 
     Raises ``ValueError`` (when traced) for an episode field of the wrong shape
-    (:func:`check_episode`), a ``steps`` that is not a positive int, or a
+    (:func:`jaxservo.vision_law.check_episode`), a ``steps`` that is not a positive int, or a
     concrete target whose vertices are not a rectangle in label order
     (:class:`jaxservo.Target`).
     """
     check_positive_int("rollout_camera", "steps", steps)
-    check_episode("rollout_camera", episode)
+    vl.check_episode("rollout_camera", episode)
     dt, law = settings.dt, settings.vision
     if isinstance(target, Rectangle):
         target = Target.of_rectangle(target)

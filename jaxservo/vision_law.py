@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxservo._checks import check_shape
 from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
 from jaxservo.depth import depth_from_face
 from jaxservo.ibvs import (
@@ -128,6 +129,20 @@ class Measurement(NamedTuple):
     uv_exact: Array  # (4, 2) the exact projection [px]
     z_true: Array  # (4,) true depths [m]
     visible: Array  # () all four vertices inside the image (in front, for normalized coordinates)
+
+
+def check_episode(where: str, episode) -> None:
+    """Trace-time shape checks of an :class:`Episode` (or
+    :class:`jaxservo.ArmEpisode`): poses (3, 3) and (3,), ``uv_star`` (4, 2),
+    ``z_star`` (4,), ``interaction`` and ``depth_source`` (); the optional fields where given."""
+    for name in ("R_w_c", "R_w_o", "R_c_m", "R_f_c_model"):
+        check_shape(where, f"episode.{name}", getattr(episode, name, None), (3, 3))
+    for name in ("t_w_c", "t_w_o", "t_c_m", "t_f_c_model"):
+        check_shape(where, f"episode.{name}", getattr(episode, name, None), (3,))
+    check_shape(where, "episode.uv_star", episode.uv_star, (4, 2))
+    check_shape(where, "episode.z_star", episode.z_star, (4,))
+    check_shape(where, "episode.interaction", episode.interaction, ())
+    check_shape(where, "episode.depth_source", episode.depth_source, ())
 
 
 def measure(camera: Camera | None, p_w: Array, T_w_c: Pose, episode, key: Array) -> Measurement:
