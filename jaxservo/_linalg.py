@@ -7,6 +7,8 @@ large batch), so the solvers here work on (n, n) matrices with a static small
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -131,3 +133,124 @@ def svd_small(A: Array, *, sweeps: int | None = None) -> tuple[Array, Array, Arr
     s = jnp.sqrt(jnp.where(pos, s2, 1.0))
     U = jnp.where(pos[None, :], W / s[None, :], 0.0)
     return U, jnp.where(pos, s, 0.0), V
+
+
+def pinv_small(A: Array, *, rcond: float) -> Array:
+    """Pseudo-inverse (n, m) of a small (m, n) ``A``, m >= n, by :func:`svd_small`;
+    singular values below ``rcond`` times the largest are dropped."""
+    U, s, V = svd_small(A)
+    keep = s > rcond * jnp.max(s)
+    inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    return (V * inv[None, :]) @ U.T
+
+
+def _householder(cols: list, rhs: list) -> tuple[list, list]:
+    """Householder QR of the columns ``cols`` (n lists of m scalars), applied to the
+    right-hand sides ``rhs`` (lists of m scalars). Returns ``(R, Q^T rhs)``: ``R``
+    as n rows of n scalars (zeros below the diagonal), each rhs transformed."""
+    m, n = len(cols[0]), len(cols)
+    cols = [list(c) for c in cols]
+    rhs = [list(r) for r in rhs]
+    for k in range(n):
+        x = cols[k][k:]
+        nx = jnp.sqrt(sum(t * t for t in x))
+        sgn = jnp.where(x[0] >= 0, 1.0, -1.0).astype(nx.dtype)
+        v = [x[0] + sgn * nx] + x[1:]
+        vv = sum(t * t for t in v)
+        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        for c in cols[k + 1 :] + rhs:
+            s = beta * sum(a * b for a, b in zip(v, c[k:], strict=True))
+            c[k:] = [b - s * a for a, b in zip(v, c[k:], strict=True)]
+        cols[k][k:] = [-sgn * nx] + [jnp.zeros_like(nx)] * (m - k - 1)
+    R = [[cols[j][i] for j in range(n)] for i in range(n)]
+    return R, rhs
+
+
+def _upper_inverse(R: list) -> list:
+    """Inverse of an upper-triangular (n, n) ``R`` (rows of scalars), as rows."""
+    n = len(R)
+    inv = [[None] * n for _ in range(n)]
+    for j in range(n):
+        for i in range(j, -1, -1):
+            s = (1.0 if i == j else 0.0) - sum(R[i][k] * inv[k][j] for k in range(i + 1, j + 1))
+            inv[i][j] = s / R[i][i]
+        for i in range(j + 1, n):
+            inv[i][j] = jnp.zeros_like(R[0][0])
+    return inv
+
+
+def _pinv_qr(A: Array, rhs: list) -> tuple[list, Array]:
+    """Least squares through Householder QR: ``R^-1 (Q^T b)[:n]`` for each ``b`` of
+    ``rhs``, and a certificate () that ``A`` has full column rank with every
+    singular value above ``rcond`` times the largest (see :func:`pinv_solve`):
+    returns ``(solutions, bound)`` with ``bound = |A|_F |R^-1|_F >= cond(A)``."""
+    m, n = A.shape
+    cols = [[A[i, j] for i in range(m)] for j in range(n)]
+    R, qtb = _householder(cols, rhs)
+    Ri = _upper_inverse(R)
+    sols = [[sum(Ri[i][k] * b[k] for k in range(i, n)) for i in range(n)] for b in qtb]
+    bound = jnp.sqrt(jnp.sum(A * A)) * jnp.sqrt(sum(Ri[i][j] ** 2 for i in range(n) for j in range(i, n)))
+    return sols, bound
+
+
+def _pinv_matrix(A: Array, rcond: float) -> Array:
+    """The thresholded pseudo-inverse (n, m) of ``A``: by QR where the
+    certificate holds, else by :func:`pinv_small` (see :func:`pinv_solve`)."""
+    m, n = A.shape
+    eye = [[jnp.asarray(1.0 if i == j else 0.0, A.dtype) for i in range(m)] for j in range(m)]
+    sols, bound = _pinv_qr(A, eye)
+    P = jnp.stack([jnp.stack(s) for s in sols], axis=1)
+    return _fallback(bound * rcond < 1.0, P, lambda a: pinv_small(a, rcond=rcond), A)
+
+
+def _fallback(ok: Array, fast: Array, slow, *operands: Array) -> Array:
+    """``fast`` where ``ok``, else ``slow(*operands)``, run inside a ``while_loop``
+    of at most one trip: under ``vmap`` it is computed only when some element
+    of the batch needs it (a batched ``cond`` or ``where`` computes it for every
+    element, every time). The operands are zeroed where ``ok``, which also keeps
+    XLA from hoisting ``slow`` out of the loop as loop-invariant."""
+
+    def body(c):
+        done, out = c
+        args = [jnp.where(done, jnp.zeros_like(a), a) for a in operands]
+        return jnp.ones_like(done), jnp.where(done, out, slow(*args))
+
+    return jax.lax.while_loop(lambda c: ~c[0], body, (ok, fast))[1]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _pinv_solve(A: Array, b: Array, rcond: float) -> Array:
+    (x,), bound = _pinv_qr(A, [[b[i] for i in range(A.shape[0])]])
+    return _fallback(bound * rcond < 1.0, jnp.stack(x), lambda a, c: pinv_small(a, rcond=rcond) @ c, A, b)
+
+
+@_pinv_solve.defjvp
+def _pinv_solve_jvp(rcond, primals, tangents):
+    A, b = primals
+    dA, db = tangents
+    P = _pinv_matrix(A, rcond)
+    x = P @ b
+    r = b - A @ x
+    N = jnp.eye(A.shape[1], dtype=A.dtype) - P @ A
+    # d(P) b at constant rank (Golub and Pereyra 1973), plus P db.
+    dx = P @ (db - dA @ x) + P @ (P.T @ (dA.T @ r)) + N @ (dA.T @ (P.T @ x))
+    return x, dx
+
+
+def pinv_solve(A: Array, b: Array, *, rcond: float) -> Array:
+    """``pinv(A) b`` (n,) for a small (m, n) ``A`` (m >= n) and ``b`` (m,), with the
+    pseudo-inverse's singular values below ``rcond`` times the largest dropped:
+    the same result as :func:`pinv_small` ``(A) @ b``, computed in ~1/10 of the work.
+
+    Householder QR solves the least-squares problem (backward stable, like the
+    SVD) wherever it certifies that no singular value is dropped:
+    ``|A|_F |R^-1|_F rcond < 1`` bounds ``cond(A) = s_max / s_min`` from above
+    (by at most a factor ``n``). Elsewhere (rank-deficient or nearly so, or not
+    finite) it falls back to the SVD (:func:`_fallback`: under ``vmap``, only
+    when some element needs it). Derivatives are those of the pseudo-inverse at
+    constant rank (custom JVP; reverse mode transposes it).
+    """
+    m, n = A.shape
+    if m < n:
+        raise ValueError(f"pinv_solve needs rows >= columns, got {A.shape}")
+    return _pinv_solve(A, b, rcond)

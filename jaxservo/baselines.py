@@ -1,4 +1,5 @@
-"""OpenCV reference solvers, called one problem at a time from NumPy.
+"""OpenCV (and, optionally, PoseLib) reference solvers, called one problem at a
+time from NumPy.
 
 These are the alternatives a user would reach for; tests and experiments use
 them as independent oracles and as the speed baseline. Each returns depths in
@@ -31,6 +32,32 @@ def opencv_p3p(p_o: np.ndarray, uv: np.ndarray, K: np.ndarray, flag: str = "P3P"
         R, _ = cv2.Rodrigues(r)
         out.append((p_o @ R.T + t.reshape(1, 3))[:, 2])
     return np.asarray(out).reshape(-1, 3)
+
+
+def poselib_p3p(p_o: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """All solutions of PoseLib's ``poselib.p3p`` (Ding et al., "Revisiting the
+    P3P Problem", CVPR 2023): depths (k, 3) of the three object points ``p_o``
+    (3, 3) [m] seen at pixels ``uv`` (3, 2) through intrinsics ``K`` (3, 3); k = 0
+    when it fails. The same contract as :func:`opencv_p3p`.
+
+    ``poselib.p3p(x, X)`` takes unit bearing vectors ``x`` (3, 3) (it returns NaN
+    poses for unnormalized rays, and no pose for other than three points) and
+    returns ``CameraPose`` objects with ``p_c = R @ p_o + t``. PoseLib is an
+    optional dependency (``pip install -e '.[bench]'``), imported here only."""
+    try:
+        import poselib
+    except ImportError as e:
+        raise ImportError("jaxservo.baselines.poselib_p3p needs PoseLib: pip install -e '.[bench]'") from e
+    p_o = np.ascontiguousarray(p_o, np.float64)
+    uv = np.asarray(uv, np.float64)
+    K = np.asarray(K, np.float64)
+    rays = np.empty((len(uv), 3))  # K^-1 [u, v, 1], K upper triangular
+    rays[:, 1] = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    rays[:, 0] = (uv[:, 0] - K[0, 2] - K[0, 1] * rays[:, 1]) / K[0, 0]
+    rays[:, 2] = 1.0
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    z = np.array([p_o @ pose.R[2] + pose.t[2] for pose in poselib.p3p(rays, p_o)]).reshape(-1, 3)
+    return z[np.isfinite(z).all(axis=1)]
 
 
 def opencv_face_from_p3p(

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxservo._checks import check_shape
-from jaxservo._linalg import solve_small, svd_small
+from jaxservo._linalg import pinv_small, pinv_solve, solve_small, svd_small
 
 Array = jax.Array
 
@@ -154,21 +154,17 @@ def interaction_estimate(
     check_shape("interaction_estimate", "z_star", z_star, ("n",), dims)
     i = form_index(form)
     check_shape("interaction_estimate", "form", i, ())
-    L_current = interaction_matrix(xy, Z)
-    L_desired = interaction_matrix(xy_star, z_star)
-    L_first = L_current if L_first is None else L_first
+    L_first = interaction_matrix(xy, Z) if L_first is None else L_first
     check_shape("interaction_estimate", "L_first", L_first, (2 * xy.shape[0], 6))
-    Ls = jnp.stack(
-        [
-            L_current,
-            L_desired,
-            0.5 * (L_current + L_desired),
-            interaction_matrix(xy, 0.5 * (z_star + Z)),
-            L_first,
-        ]
-    )
-    onehot = jnp.arange(len(INTERACTION_FORMS)) == i
-    return jnp.sum(jnp.where(onehot[:, None, None], Ls, 0.0), axis=0)
+    # Two matrices, not one per form: L(s, Z_s) with Z_s = Z, or (z* + Z) / 2
+    # for "paper", and L(s*, z*); "mean" halves each (exact, so it is the same
+    # value as (L + L*) / 2).
+    k = {f: INTERACTION_FORMS.index(f) for f in INTERACTION_FORMS}
+    L_s = interaction_matrix(xy, jnp.where(i == k["paper"], 0.5 * (z_star + Z), Z))
+    L_d = interaction_matrix(xy_star, z_star)
+    L_hat = jnp.where(i == k["mean"], 0.5 * L_s + 0.5 * L_d, L_s)
+    L_hat = jnp.where(i == k["desired"], L_d, L_hat)
+    return jnp.where(i == k["constant"], L_first, L_hat)
 
 
 def estimated_interaction(
@@ -210,7 +206,9 @@ def pinv_apply(
     check_shape("pinv_apply", "L", L, ("2n", 6), dims)
     check_shape("pinv_apply", "e", e, ("2n",), dims)
     if method == "svd":
-        return pinv(L, rcond=rcond, damping=damping) @ e
+        if damping > 0:
+            return pinv(L, rcond=rcond, damping=damping) @ e
+        return pinv_solve(L, e, rcond=rcond)
     if method != "normal":
         raise ValueError(f"method must be 'svd' or 'normal', got {method!r}")
     A = jnp.sum(L[:, :, None] * L[:, None, :], axis=0) + damping * damping * jnp.eye(6, dtype=L.dtype)
@@ -229,12 +227,10 @@ def pinv(L: Array, *, rcond: float = 1e-6, damping: float = 0.0) -> Array:
     rows = check_shape("pinv", "L", L, (None, 6))[0]
     if rows < 6:
         raise ValueError(f"pinv: L must have shape (2n, 6) with 2n >= 6, got {jnp.shape(L)}")
+    if damping <= 0:
+        return pinv_small(L, rcond=rcond)
     U, s, V = svd_small(L)
-    keep = s > rcond * jnp.max(s)
-    if damping > 0:
-        inv = s / (s * s + damping * damping)
-    else:
-        inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    inv = s / (s * s + damping * damping)
     return (V * inv[None, :]) @ U.T
 
 

@@ -242,6 +242,14 @@ def frame_record(t: Array, m: Measurement, out: LawOutput, uv_star: Array) -> di
     )
 
 
+def _materialize(z: Array, valid: Array) -> tuple[Array, Array]:
+    """``(z, valid)`` unchanged, computed once: a product with the identity is not
+    fused into consumers (XLA CPU drops ``optimization_barrier``)."""
+    zv = jnp.concatenate([z, valid.astype(z.dtype)[None]])
+    zv = jnp.dot(jnp.eye(zv.shape[0], dtype=z.dtype), zv, precision="highest")
+    return zv[:-1], zv[-1] > 0.5
+
+
 def _model(episode) -> tuple[Camera, Array, Array]:
     cam = episode.camera_model
     z_const = jnp.mean(episode.z_star) if episode.z_const is None else episode.z_const
@@ -253,12 +261,14 @@ def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: A
     the controller's model."""
     cam, xy_star, z_const = _model(episode)
     est = depth_from_face(cam, uv, episode.face_model, method=settings.depth_method)
-    z_est = jnp.where(est.valid, est.z, episode.z_star)
+    # Materialize the depths once: fused into their consumers (every entry of
+    # every L below), XLA recomputes the solver's last stages per entry.
+    z_est, valid = _materialize(jnp.where(est.valid, est.z, episode.z_star), est.valid)
     xy = normalize(cam, uv)
     Z = depths_of(episode.depth_source, z_true=z_true, z_est=z_est, z_const=z_const)
     L_now = interaction_estimate("current", xy, xy_star, Z, episode.z_star)
     L_hat = interaction_estimate(episode.interaction, xy, xy_star, Z, episode.z_star, L_first)
-    return (xy - xy_star).reshape(-1), L_hat, L_now, z_est, est.valid
+    return (xy - xy_star).reshape(-1), L_hat, L_now, z_est, valid
 
 
 def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:

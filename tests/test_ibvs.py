@@ -86,6 +86,81 @@ def test_jacobi_svd_against_numpy(dtype, tol):
     np.testing.assert_allclose(np.sort(s, axis=1)[:, ::-1], s_np, atol=tol * s_np[:, :1].max())
 
 
+@functools.cache
+def _pinv_pair(dtype_name):
+    """jit(vmap) of the fast thresholded solve and of the SVD it must equal."""
+    from jaxservo._linalg import pinv_small, pinv_solve
+
+    fast = jax.jit(jax.vmap(lambda A, b: pinv_solve(A, b, rcond=1e-6)))
+    svd = jax.jit(jax.vmap(lambda A, b: pinv_small(A, rcond=1e-6) @ b))
+    return fast, svd
+
+
+def _pinv_batch(rng, n, dtype):
+    """(n, 8, 6) matrices with column scales over four decades: full rank, a
+    repeated column (rank 5), a column scaled to 1e-8 of the rest (dropped by
+    the threshold), all-zero, and non-finite entries; and right-hand sides."""
+    A = rng.normal(size=(n, 8, 6)) * rng.uniform(0.01, 100, size=(n, 1, 6))
+    kind = rng.integers(0, 6, size=n)
+    A[kind == 1, :, 5] = 3.0 * A[kind == 1, :, 2]
+    A[kind == 2, :, 4] *= 1e-8 / np.abs(A[kind == 2]).max(axis=(1, 2))[:, None]
+    A[kind == 3] = 0.0
+    A[kind == 4, 3, 1] = np.nan
+    return A.astype(dtype), rng.normal(size=(n, 8)).astype(dtype), kind
+
+
+@pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-11), (np.float32, 2e-4)])
+def test_pinv_solve_equals_thresholded_svd(dtype, tol):
+    """The QR fast path of the default pseudo-inverse gives the thresholded SVD's
+    ``pinv(A) b`` wherever it certifies full rank, and falls back to the SVD
+    itself elsewhere (rank-deficient, a singular value under the threshold,
+    zero, NaN), in one batch: relative to ``|pinv(A) b|`` within ``tol``, and
+    bit-identical where the SVD was used."""
+    fast, svd = _pinv_pair(np.dtype(dtype).name)
+    A, b, kind = _pinv_batch(np.random.default_rng(11), 96, dtype)
+    x_fast, x_svd = np.asarray(fast(A, b), np.float64), np.asarray(svd(A, b), np.float64)
+    fin = np.isfinite(x_svd).all(axis=1)
+    assert np.array_equal(fin, np.isfinite(x_fast).all(axis=1))
+    scale = np.maximum(np.abs(x_svd).max(axis=1), 1e-30)
+    err = np.where(fin[:, None], np.abs(x_fast - x_svd), 0.0).max(axis=1) / scale
+    assert err.max() < tol, (err.max(), kind[np.argmax(err)])
+    # The repeated-column, tiny-column and zero matrices went through the SVD.
+    np.testing.assert_array_equal(x_fast[np.isin(kind, (1, 2, 3))], x_svd[np.isin(kind, (1, 2, 3))])
+    # Against NumPy's LAPACK pseudo-inverse on the finite matrices (float64 only).
+    if dtype == np.float64:
+        ok = np.isfinite(A).all(axis=(1, 2))
+        ref = np.stack([np.linalg.pinv(a, rcond=1e-6) @ v for a, v in zip(A[ok], b[ok], strict=True)])
+        np.testing.assert_allclose(x_fast[ok], ref, atol=1e-10 * np.abs(ref).max())
+
+
+def test_pinv_solve_derivatives():
+    """Forward and reverse derivatives of the fast solve (custom JVP, constant
+    rank) equal jacfwd through the Jacobi SVD, full rank and rank-deficient,
+    and central differences where the rank is full."""
+    from jaxservo._linalg import pinv_small, pinv_solve
+
+    A, b, kind = _pinv_batch(np.random.default_rng(12), 24, np.float64)
+    keep = np.isin(kind, (0, 1))  # full rank, and a rank kept under perturbation
+    A, b, kind = jnp.asarray(A[keep]), jnp.asarray(b[keep]), kind[keep]
+    fast = lambda A, b: pinv_solve(A, b, rcond=1e-6)  # noqa: E731
+    svd = lambda A, b: pinv_small(A, rcond=1e-6) @ b  # noqa: E731
+    jf = jax.vmap(jax.jacfwd(fast, argnums=(0, 1)))(A, b)
+    jr = jax.vmap(jax.jacrev(fast, argnums=(0, 1)))(A, b)
+    js_ = jax.vmap(jax.jacfwd(svd, argnums=(0, 1)))(A, b)
+    for f, r, s in zip(jf, jr, js_, strict=True):
+        scale = float(jnp.max(jnp.abs(s)))
+        np.testing.assert_allclose(f, s, atol=1e-9 * scale)
+        np.testing.assert_allclose(r, f, atol=1e-12 * scale)
+    # Central differences along a random direction, full-rank matrices.
+    rng = np.random.default_rng(13)
+    dA, db = jnp.asarray(rng.normal(size=A.shape)), jnp.asarray(rng.normal(size=b.shape))
+    h = 1e-6
+    fd = (jax.vmap(fast)(A + h * dA, b + h * db) - jax.vmap(fast)(A - h * dA, b - h * db)) / (2 * h)
+    jv = jnp.einsum("nkij,nij->nk", jf[0], dA) + jnp.einsum("nki,ni->nk", jf[1], db)
+    full = kind == 0
+    np.testing.assert_allclose(jv[full], fd[full], rtol=1e-5, atol=1e-7 * float(jnp.max(jnp.abs(jv))))
+
+
 def test_servo_loop_has_no_lapack_call():
     """The IBVS step lowers to plain arithmetic: jaxlib's batched LAPACK kernels
     deadlocked when two host devices called them at once (``gesdd`` in the old

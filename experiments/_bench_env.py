@@ -1,0 +1,186 @@
+"""Shared plumbing of the benchmarks: what machine and software a number was
+measured on, and how long its compile took, cold and warm.
+
+- :func:`environment` -> the ``"environment"`` block every benchmark JSON
+  carries: Python, jax, jaxlib, numpy, OpenCV and PoseLib versions (``None``
+  when not installed), the platform, the CPU model and SIMD extensions
+  (``/proc/cpuinfo``), the core counts, the machine load (``os.getloadavg()``) at the start and the end
+  of the run, the ``XLA_FLAGS`` in effect and the date (UTC). Call it once at the start and
+  once at the end with the start's block: ``env = environment()`` ... ``env =
+  environment(started=env)``.
+- :func:`compile_times` -> ``{"cold_s", "warm_s", ...}``: the first call of a
+  fresh ``jax.jit`` minus a steady call (cold), then the same for a second,
+  fresh jitted function object built the same way in the same process (warm:
+  retrace and lowering again, and the compile again unless the persistent
+  compilation cache has it, which the result says).
+
+Importing this module imports nothing heavy; JAX is imported inside the
+functions that need it (the caller sets ``XLA_FLAGS`` before that).
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+_DISTRIBUTIONS = {
+    "jax": "jax",
+    "jaxlib": "jaxlib",
+    "numpy": "numpy",
+    "opencv": "opencv-python-headless",
+    "poselib": "poselib",
+    "mujoco": "mujoco",
+    "mujoco_mjx": "mujoco-mjx",
+    "jaxservo": "jaxservo",
+}
+
+_SIMD = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "amx_tile", "neon", "asimd", "sve")
+
+
+def _dist_version(name: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
+def _versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    out.update({k: _dist_version(d) for k, d in _DISTRIBUTIONS.items()})
+    if out["opencv"] is None:  # another OpenCV wheel (opencv-python, -contrib)
+        try:
+            import cv2
+
+            out["opencv"] = cv2.__version__
+        except ImportError:
+            pass
+    return out
+
+
+def cpu_model() -> str | None:
+    """The CPU's ``model name`` from ``/proc/cpuinfo`` (``None`` where there is none)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("model name", "Model", "Hardware"):
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def cpu_simd() -> list[str]:
+    """The SIMD extensions in ``/proc/cpuinfo``'s flags that XLA's CPU code can use."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("flags", "Features"):
+                    have = set(value.split())
+                    return [x for x in _SIMD if x in have]
+    except OSError:
+        pass
+    return []
+
+
+def _load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def environment(started: dict | None = None) -> dict[str, Any]:
+    """The ``"environment"`` block of a benchmark's JSON (see the module docstring).
+
+    ``started``: the block this returned at the start of the run; its
+    ``load_avg.start`` is kept and ``load_avg.end`` is measured now."""
+    try:
+        available = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        available = os.cpu_count()
+    env: dict[str, Any] = {
+        "versions": _versions(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_model": cpu_model(),
+        "cpu_simd": cpu_simd(),
+        "cpu_count": os.cpu_count(),
+        "cpus_available": available,
+        "load_avg": {"start": _load(), "end": None},
+        "xla_flags": os.environ.get("XLA_FLAGS"),
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    if "jax" in sys.modules:
+        import jax
+
+        env["jax_backend"] = jax.default_backend()
+        env["jax_devices"] = len(jax.devices())
+        env["jax_enable_x64"] = bool(jax.config.jax_enable_x64)
+        env["jax_compilation_cache_dir"] = jax.config.jax_compilation_cache_dir
+    if started is not None:
+        env["load_avg"] = {"start": started["load_avg"]["start"], "end": _load()}
+    return env
+
+
+def compile_times(make_fn: Callable[[], Callable], *args, repeats: int = 3) -> dict[str, Any]:
+    """Cold and warm compile seconds of the jitted function ``make_fn()`` on ``args``.
+
+    ``make_fn`` builds a new jitted function object each call (e.g. ``lambda:
+    jax.jit(jax.vmap(lambda u: solve(u)))``). Cold: its first call minus the
+    fastest of ``repeats`` steady calls (``run_s``). Warm: the first call of a
+    second ``make_fn()`` minus the same ``run_s``, in the same process: the
+    retrace and lowering, and either a persistent-cache hit (``warm_cache_hits``
+    > 0) or a full recompile. Both are differences of wall times: where a steady
+    call is long and the machine busy, they carry that call's noise (``run_s``
+    to ``run_s_max``), and a warm time can come out negative. A caller that
+    wants the compiled function keeps it from ``make_fn`` (the last one built
+    is the warm one)."""
+    import jax
+    from jax import monitoring
+
+    hits = {"n": 0}
+
+    def listener(event: str, **kwargs) -> None:
+        if event == "/jax/compilation_cache/cache_hits":
+            hits["n"] += 1
+
+    def timed(f) -> float:
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        return time.perf_counter() - t0
+
+    monitoring.register_event_listener(listener)
+    try:
+        f = make_fn()
+        first = timed(f)
+        cold_hits = hits["n"]
+        runs = [timed(f) for _ in range(max(1, repeats))]
+        run = min(runs)
+        hits["n"] = 0
+        g = make_fn()
+        fresh = timed(g)
+        warm_hits = hits["n"]
+    finally:
+        monitoring.unregister_event_listener(listener)
+    cache = jax.config.jax_compilation_cache_dir
+    return {
+        "cold_s": first - run,
+        "warm_s": fresh - run,
+        "run_s": run,
+        "run_s_max": max(runs),
+        "first_call_s": first,
+        "fresh_first_call_s": fresh,
+        "persistent_cache": bool(cache),
+        "cold_cache_hits": cold_hits,
+        "warm_cache_hits": warm_hits,
+        "warm_is": "persistent-cache hit" if warm_hits else "retrace + recompile",
+    }
