@@ -349,14 +349,15 @@ def _triplet_candidates_scalar(m, d, method, z0, iterations):
         iterations = NAIVE_ITERATIONS if iterations is None else iterations
     else:
         raise ValueError(f"method must be 'p3p' or 'newton', got {method!r}")
-    zs, good, res, used = [], [], [], []
-    for s0, ok0 in zip(starts, start_ok, strict=True):
-        z, conv, r, u = _newton_scalar(s0, rows, ds, iterations)
-        zs.append(z)
-        good.append(ok0 & conv & (z[0] > 0) & (z[1] > 0) & (z[2] > 0))
-        res.append(r)
-        used.append(u)
-    return zs, good, res, used, starts
+    # One Newton program for every slot (vmap over the start axis), not one per slot.
+    S = jnp.stack([jnp.stack(s0) for s0 in starts])
+    Z, conv, R, U = jax.vmap(lambda s0: _newton_scalar([s0[0], s0[1], s0[2]], rows, ds, iterations))(S)
+    Z = jnp.stack(Z, axis=-1)
+    ok0 = jnp.stack(start_ok)
+    G = ok0 & conv & jnp.all(Z > 0, axis=-1)
+    K = len(starts)
+    zs = [(Z[k, 0], Z[k, 1], Z[k, 2]) for k in range(K)]
+    return zs, [G[k] for k in range(K)], [R[k] for k in range(K)], [U[k] for k in range(K)], starts
 
 
 def _triplet_candidates(m, d, method, z0, iterations):
@@ -745,6 +746,27 @@ def depth_from_face(
     )
 
 
+#: Weights of a triplet's three points that give the face's remaining vertex
+#: (``P_missing = P_j + P_k - P_opposite``) for triplets (1, 2, 3) and (1, 2, 4).
+_COMPLETION = ((-1.0, 1.0, 1.0), (1.0, -1.0, 1.0))
+
+
+def _paper_triplet(camera, m3, d3, uv_missing, w, method, iterations, input_ok) -> DepthResult:
+    """One triplet of :func:`two_triplet_depths`: candidates, each scored by the
+    reprojection of the face's remaining vertex ``sum_i w_i z_i m_i`` against
+    ``uv_missing`` (2,)."""
+    m3, d3, _ = _sanitize_rays(m3, d3, None)
+    zs, good, res, used, _ = _triplet_candidates_scalar(
+        jax.lax.stop_gradient(m3), jax.lax.stop_gradient(d3), method, None, iterations
+    )
+    z_all = jax.lax.stop_gradient(jnp.stack([jnp.stack(z) for z in zs]))
+    p_missing = jnp.einsum("ki,i,ij->kj", z_all, w, jax.lax.stop_gradient(m3))
+    reproj = _reprojection_error(camera, p_missing, jax.lax.stop_gradient(uv_missing))
+    ok = input_ok & _triplet_well_posed(m3, d3)
+    score = [reproj[k] for k in range(len(zs))]
+    return _finish(triplet_equations, m3, d3, zs, good, res, used, score, ok)
+
+
 def two_triplet_depths(
     camera: Camera,
     uv: Array,
@@ -775,17 +797,15 @@ def two_triplet_depths(
     m4, uv, pixels_ok = _rays_from_pixels(camera, uv)
     m4, _, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
     input_ok = input_ok & pixels_ok & _face_ok(face) & _convex_in_label_order(uv, label_tol_px)
-    results = []
-    for triplet in (TRIPLET_123, TRIPLET_124):
-        m3, d3, _ = _sanitize_rays(m4[np.asarray(triplet)], face.distances(triplet), None)
-        zs, good, res, used, _ = _triplet_candidates_scalar(
-            jax.lax.stop_gradient(m3), jax.lax.stop_gradient(d3), method, None, iterations
-        )
-        z_all = jnp.stack([jnp.stack(z) for z in zs])
-        _, reproj = _missing_vertex(camera, m4, uv, z_all, triplet)
-        ok = input_ok & _triplet_well_posed(m3, d3)
-        score = [reproj[k] for k in range(len(zs))]
-        results.append(_finish(triplet_equations, m3, d3, zs, good, res, used, score, ok))
+    idx = np.asarray([TRIPLET_123, TRIPLET_124])
+    # Both triplets in one program (vmap over the triplet axis): the missing
+    # vertex of each, as the sum of its two neighbours minus its opposite vertex.
+    missing = [next(i for i in range(4) if i not in t) for t in (TRIPLET_123, TRIPLET_124)]
+    d3s = jnp.stack([face.distances(TRIPLET_123), face.distances(TRIPLET_124)])
+    r2 = jax.vmap(
+        lambda m3, d3, uv_m, w: _paper_triplet(camera, m3, d3, uv_m, w, method, iterations, input_ok)
+    )(m4[idx], d3s, uv[np.asarray(missing)], jnp.asarray(_COMPLETION, m4.dtype))
+    results = [jax.tree_util.tree_map(lambda a, k=k: a[k], r2) for k in range(2)]
     r123, r124 = results
     z12 = 0.5 * (r123.z[:2] + r124.z[:2])
     z = jnp.concatenate([z12, r123.z[2:3], r124.z[2:3]])
