@@ -20,10 +20,13 @@ functions that need it (the caller sets ``XLA_FLAGS`` before that).
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import os
 import platform
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -184,3 +187,23 @@ def compile_times(make_fn: Callable[[], Callable], *args, repeats: int = 3) -> d
         "warm_cache_hits": warm_hits,
         "warm_is": "persistent-cache hit" if warm_hits else "retrace + recompile",
     }
+
+
+@contextlib.contextmanager
+def jax_cache(mode: str):
+    """``mode="temp"``: a new, empty persistent compilation cache for the run
+    (so a cold compile is a real one and a warm one a cache hit), removed
+    afterwards; ``"none"``: no persistent cache. Enter before the first compile."""
+    import jax
+
+    if mode not in ("temp", "none"):
+        raise ValueError(f"jax cache mode must be 'temp' or 'none', got {mode!r}")
+    cache_dir = tempfile.mkdtemp(prefix="jaxservo_bench_cache.") if mode == "temp" else None
+    if cache_dir is not None:
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    try:
+        yield cache_dir
+    finally:
+        if cache_dir is not None:
+            shutil.rmtree(cache_dir, ignore_errors=True)

@@ -61,8 +61,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
-import tempfile
 import time
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
@@ -71,7 +69,7 @@ import cv2  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench_env import compile_times, environment  # noqa: E402
+from _bench_env import compile_times, environment, jax_cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -243,16 +241,8 @@ def main():
     )
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
-    cache_dir = None
-    if args.jax_cache == "temp":  # before the first compile (the cache starts with it)
-        cache_dir = tempfile.mkdtemp(prefix="bench_depth_jax_cache.")
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    try:
+    with jax_cache(args.jax_cache):
         run(args, sizes)
-    finally:
-        if cache_dir is not None:
-            shutil.rmtree(cache_dir, ignore_errors=True)
 
 
 def run(args, sizes):

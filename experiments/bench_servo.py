@@ -1,14 +1,23 @@
 """Benchmark: camera-steps per second of the IBVS loop with the depth solver in it.
 
-jaxservo: ``jit(vmap(rollout))`` of the free-flying camera (rule "current":
-depths estimated every step by ``depth_from_face(method="paper")``, the
-paper's two-triplet procedure, from rounded pixels) at
-batch 1, 64, 1024, 4096; compile time apart. Baseline: the same loop per
-episode in NumPy + OpenCV, as users of ViSP's or Corke's toolboxes write it
-(project, round, ``cv2.solvePnP(IPPE_SQUARE)`` for the depths, ``np.linalg.pinv``,
-saturation, SE(3) exponential), in the same run.
+jaxservo: ``jit(vmap(rollout))`` of the free-flying camera with the default
+``ServoSettings`` (30 Hz; the paper's two-triplet depth estimate every step,
+``depth_from_face(method="paper")``, from rounded pixels; ``L_hat`` of the
+current features and estimated depths; the thresholded pseudo-inverse;
+saturation at 0.25 m/s and 30 deg/s; no stopping threshold, so every episode
+does the same work) at batch 1, 64, 1024, 4096, and the same with
+``pinv_method="normal"``. Compile times cold (an empty persistent cache) and
+warm (a cache hit) apart. Baseline: the same loop per episode in NumPy +
+OpenCV, as users of ViSP's or Corke's toolboxes write it (project, round,
+``cv2.solvePnP(IPPE_SQUARE)`` for the depths, ``np.linalg.pinv``, saturation,
+SE(3) exponential), in the same run; the final positions of both are compared.
 
-  python experiments/bench_servo.py [--steps 200] [--sizes 1,64,1024,4096] [--out results/bench_servo.json]
+  python experiments/bench_servo.py [--steps 200] [--sizes 1,64,1024,4096]
+      [--out results/bench_servo.json] [--jax-cache temp|none]
+
+JSON: steps, settings, numpy_steps_per_s, jaxservo (rows: method, batch,
+compile_s (= compile.cold_s), compile {cold_s, warm_s, ...}, run_s,
+steps_per_s, ratio_vs_numpy), final_position_deviation_m, environment.
 """
 
 from __future__ import annotations
@@ -26,6 +35,8 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+from _bench_env import compile_times, environment, jax_cache  # noqa: E402
+
 import jaxservo as js  # noqa: E402
 from jaxservo import io  # noqa: E402
 from jaxservo.baselines import opencv_ippe_square  # noqa: E402
@@ -34,10 +45,8 @@ from jaxservo.sim_camera import Episode, ServoSettings, rollout  # noqa: E402
 
 CAM = js.flea3()
 FACE = js.square(0.02)
-# Never stop early (fixed work per step); normal-equation pseudo-inverse (full-rank L).
-SETTINGS = ServoSettings(
-    js.VisionSettings(rate=25.0, threshold=0.0, v_max=1.0, w_max=float(np.pi / 2), pinv_method="normal")
-)
+#: The defaults (threshold 0: never stop early, so the work per step is fixed).
+SETTINGS = ServoSettings()
 
 
 def episodes(n: int, seed: int = 0, rounding: bool = True) -> Episode:
@@ -71,7 +80,7 @@ def numpy_episode(ep: dict, i: int, steps: int, K: np.ndarray, p_o: np.ndarray):
     R, t = ep["R_w_c"][i], ep["t_w_c"][i]
     xs = (ep["uv_star"][i] - K[:2, 2]) / np.diag(K)[:2]
     z_star = ep["z_star"][i]
-    limits = np.array([1.0] * 3 + [np.pi / 2] * 3)
+    limits = np.array([SETTINGS.vision.v_max] * 3 + [SETTINGS.vision.w_max] * 3)
     for _ in range(steps - 1):  # the last recorded pose is before the last motion
         p_c = (p_o - t) @ R
         uv = p_c[:, :2] / p_c[:, 2:3] * np.diag(K)[:2] + K[:2, 2]
@@ -84,7 +93,7 @@ def numpy_episode(ep: dict, i: int, steps: int, K: np.ndarray, p_o: np.ndarray):
             x, y, iz = xy[k, 0], xy[k, 1], 1.0 / z[k]
             L[2 * k] = [-iz, 0, x * iz, x * y, -(1 + x * x), y]
             L[2 * k + 1] = [0, -iz, y * iz, 1 + y * y, -x * y, -x]
-        v = -0.5 * np.linalg.pinv(L, rcond=1e-6) @ (xy - xs).ravel()
+        v = -0.5 * np.linalg.pinv(L, rcond=SETTINGS.vision.rcond) @ (xy - xs).ravel()
         v = v / max(1.0, np.max(np.abs(v) / limits))
         dR, _ = cv2.Rodrigues(v[3:] * SETTINGS.dt)
         th = np.linalg.norm(v[3:] * SETTINGS.dt)
@@ -107,7 +116,14 @@ def main():
     ap.add_argument("--numpy-episodes", type=int, default=10)
     ap.add_argument("--out", default="results/bench_servo.json")
     ap.add_argument("--exact-pixels", action="store_true", help="no rounding (checks that both loops agree)")
+    ap.add_argument("--jax-cache", choices=["temp", "none"], default="temp")
     args = ap.parse_args()
+    with jax_cache(args.jax_cache):
+        run(args)
+
+
+def run(args):
+    env = environment()
     sizes = [int(s) for s in args.sizes.split(",")]
     ep = episodes(max(sizes), rounding=not args.exact_pixels)
     n_np = args.numpy_episodes
@@ -120,33 +136,41 @@ def main():
         f"NumPy + OpenCV loop: {np_rate:,.0f} camera-steps/s ({n_np} episodes x {args.steps} steps)",
         flush=True,
     )
-    rows = []
-    for n in sizes:
-        sub = jax.tree_util.tree_map(lambda x, n=n: x[:n], ep)
-        keys = jax.random.split(jax.random.PRNGKey(0), n)
-        f = jax.jit(jax.vmap(lambda e, k: rollout(CAM, FACE, e, k, steps=args.steps, settings=SETTINGS)))
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(f(sub, keys))
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(f(sub, keys))
-        run = time.perf_counter() - t0
-        rate = n * args.steps / run
-        rows.append(
-            {
-                "batch": n,
-                "compile_s": first - run,
-                "run_s": run,
-                "steps_per_s": rate,
-                "ratio_vs_numpy": rate / np_rate,
-            }
-        )
-        print(
-            f"  jaxservo batch {n:>5}: {rate:12,.0f} camera-steps/s  x{rate / np_rate:6.1f}  (compile {first - run:.1f} s)",
-            flush=True,
-        )
+    rows, t_jax = [], None
+    for method in ("svd", "normal"):
+        settings = SETTINGS._replace(vision=SETTINGS.vision._replace(pinv_method=method))
+        label = "default" if method == SETTINGS.vision.pinv_method else f"pinv_method={method}"
+        for n in sizes:
+            sub = jax.tree_util.tree_map(lambda x, n=n: x[:n], ep)
+            keys = jax.random.split(jax.random.PRNGKey(0), n)
+
+            def make(settings=settings):
+                return jax.jit(
+                    jax.vmap(lambda e, k: rollout(CAM, FACE, e, k, steps=args.steps, settings=settings))
+                )
+
+            comp = compile_times(make, sub, keys, repeats=2)
+            rate = n * args.steps / comp["run_s"]
+            rows.append(
+                {
+                    "method": label,
+                    "batch": n,
+                    "compile_s": comp["cold_s"],
+                    "compile": comp,
+                    "run_s": comp["run_s"],
+                    "steps_per_s": rate,
+                    "ratio_vs_numpy": rate / np_rate,
+                }
+            )
+            print(
+                f"  jaxservo {label:18s} batch {n:>5}: {rate:12,.0f} camera-steps/s  x{rate / np_rate:6.1f}"
+                f"  (compile cold {comp['cold_s']:.1f} s, warm {comp['warm_s']:.1f} s)",
+                flush=True,
+            )
+            if method == SETTINGS.vision.pinv_method and n >= n_np and t_jax is None:
+                out = make()(sub, keys)
+                t_jax = np.asarray(out.history.t_w_c[:n_np, -1])
     # Same trajectories: the final camera positions of the NumPy episodes agree.
-    t_jax = np.asarray(out.history.t_w_c[:n_np, -1])
     dev = float(np.max(np.abs(t_jax - np.asarray(t_np))))
     print(
         f"max |t_w_c(jax) - t_w_c(numpy)| after {args.steps} steps: {dev:.2e} m (last step recorded before its motion)"
@@ -154,10 +178,14 @@ def main():
     io.write_json(
         args.out,
         {
+            "benchmark": "bench_servo",
             "steps": args.steps,
+            "settings": {k: v for k, v in SETTINGS.vision._asdict().items() if k != "controller"},
             "numpy_steps_per_s": np_rate,
+            "numpy_episodes": n_np,
             "jaxservo": rows,
             "final_position_deviation_m": dev,
+            "environment": environment(started=env),
         },
     )
     print(f"wrote {args.out}")

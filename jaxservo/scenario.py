@@ -313,7 +313,9 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         )
     R_off = so3_exp(f(np.deg2rad(cfg.initial_rotation_deg)))
     R_0, t_0 = R_s @ R_off, t_s + R_s @ f(cfg.initial_offset)
-    q0, ok, err = solve_ik_compiled(arm, R_0, t_0, q_star)
+    # A fresh host array as the seed: a jit output's sharding would change the
+    # lowered program (and its cache key) from the first call's.
+    q0, ok, err = solve_ik_compiled(arm, R_0, t_0, f(np.asarray(q_star)))
     if not bool(ok):
         raise ConfigError(
             INITIAL_POSE_FIELDS,

@@ -140,6 +140,15 @@ def _theta_cols(cfg: TuneConfig, theta) -> dict:
     return dict(zip(param_names(cfg), map(float, np.asarray(theta)), strict=True))
 
 
+def host_array(x) -> jax.Array:
+    """``x`` as a fresh array from host memory, the way a notebook passes ``theta``
+    (``jnp.asarray`` of NumPy values): an optimizer's output carries a device
+    sharding into the lowered program, whose persistent-cache key then differs
+    from the notebook's, and the same gradient would be compiled twice."""
+    a = np.asarray(x)
+    return jnp.asarray(a, a.dtype)
+
+
 def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=None) -> dict:
     """The optax loop from ``initial_params`` (or from ``state.npz``): one masked
     gradient of the training batch per step, each step saved as it ends (then
@@ -148,19 +157,16 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
     grad_fn = compiled(cfg).grad
     dtype = sc.arm.q_min.dtype
     opt = make_optimizer(cfg)
-    # Committed to one device from the start, as optax's updates are: a change of
-    # committedness between calls would compile the gradient again.
-    device = jax.local_devices()[0]
-    theta = jax.device_put(jnp.asarray(initial_params(cfg), dtype), device)
+    theta = jnp.asarray(initial_params(cfg), dtype)
     state = opt.init(theta)
     rows = _read_csv(out / "history.csv")
     start = 0
     if (out / "state.npz").exists() and rows:
         saved = np.load(out / "state.npz")
         start = int(saved["step"])
-        theta = jax.device_put(jnp.asarray(saved["theta"], dtype), device)
+        theta = jnp.asarray(saved["theta"], dtype)
         leaves, treedef = jax.tree.flatten(state)
-        leaves = [jax.device_put(jnp.asarray(saved[f"s{i}"], x.dtype), device) for i, x in enumerate(leaves)]
+        leaves = [jnp.asarray(saved[f"s{i}"], x.dtype) for i, x in enumerate(leaves)]
         state = jax.tree.unflatten(treedef, leaves)
         rows = rows[:start]
     steps = cfg.optimizer.steps
@@ -174,7 +180,7 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
     with bar:
         for k in range(start, steps):
             t0 = time.perf_counter()
-            ev = jax.block_until_ready(grad_fn(sc, theta, batch))
+            ev = jax.block_until_ready(grad_fn(sc, host_array(theta), batch))
             used = np.asarray(ev.used)
             row = {
                 "step": k,

@@ -535,3 +535,48 @@ def test_continuity_rate_is_a_per_episode_value():
     r2 = f(batch._replace(mu=mus * 2), keys)
     assert f._cache_size() == 1  # new values, the same executable
     assert not np.allclose(r2.history.v_c[:, 1], r.history.v_c[:, 1])
+
+
+def _svd_law(gain, settings, mu):
+    """The IBVS law with the pseudo-inverse taken by the Jacobi SVD itself (the
+    default before the certified QR path): the oracle of the next test."""
+    from jaxservo._linalg import pinv_small
+
+    def step(L_hat, e, state, dt):
+        u = pinv_small(L_hat, rcond=settings.rcond) @ e
+        v = ibvs.saturate(-gain(jnp.max(jnp.abs(u))) * u, v_max=settings.v_max, w_max=settings.w_max)
+        return v, state
+
+    return ibvs.Controller(lambda L_hat, e: ibvs.ControllerState(jnp.zeros((), e.dtype), e[:6]), step)
+
+
+def test_default_pseudo_inverse_gives_the_svd_trajectories():
+    """The default law (QR where full rank is certified, the SVD elsewhere) and
+    the law on the SVD alone give the same trajectories over 200 steps of 25 Hz
+    from 16 poses with integer pixels and the paper's depth estimate, each
+    interaction form: camera positions within 1e-9 m, twists within 1e-7 of their
+    size (the rounding of pixels did not flip anywhere)."""
+    s = ServoSettings(js.VisionSettings(rate=25.0, v_max=1.0, w_max=float(np.pi / 2)))
+    svd = s._replace(vision=s.vision._replace(controller=_svd_law))
+    rng = np.random.default_rng(5)
+    eps = []
+    for k in range(16):
+        form = ibvs.INTERACTION_FORMS[k % 4]
+        ep = _episode(
+            "current", rounding=True, dx=float(rng.uniform(-0.03, 0.03)), rz=float(rng.uniform(-0.5, 0.5))
+        )
+        eps.append(
+            ep._replace(interaction=ibvs.form_index(form), depth_source=ibvs.source_index("estimated"))
+        )
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *eps)
+    keys = jax.random.split(jax.random.PRNGKey(0), 16)
+    run = lambda settings: (
+        jax.jit(  # noqa: E731
+            jax.vmap(lambda e, k: rollout(CAM, FACE, e, k, steps=200, settings=settings))
+        )(batch, keys).history
+    )
+    a, b = run(s), run(svd)
+    assert float(jnp.max(jnp.abs(a.t_w_c - b.t_w_c))) < 1e-9
+    assert float(jnp.max(jnp.abs(a.v_c - b.v_c))) < 1e-7 * float(jnp.max(jnp.abs(b.v_c)))
+    np.testing.assert_array_equal(a.uv, b.uv)
+    assert float(jnp.max(jnp.abs(a.t_w_c[:, -1] - a.t_w_c[:, 0]))) > 0.01  # the camera moved

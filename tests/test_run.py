@@ -10,7 +10,7 @@ import yaml
 
 from jaxservo import config as cfgmod
 from jaxservo.cli import main
-from jaxservo.scenario import RunConfig, build_scenario
+from jaxservo.scenario import RunConfig, build_scenario, solve_ik_compiled
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -19,7 +19,10 @@ PNG = b"\x89PNG\r\n\x1a\n"
 @pytest.mark.timeout(400)
 def test_jaxservo_run_converges_and_writes_its_outputs(tmp_path, capsys):
     out = tmp_path / "run"
+    solve_ik_compiled.clear_cache()
     assert main(["run", "--out", str(out)]) == 0  # the built-in paper scenario
+    # Both poses' inverse kinematics (built twice: the check, then the run) ran one program.
+    assert solve_ik_compiled._cache_size() == 1
     printed = capsys.readouterr().out
     assert str(out) in printed and "settled: True" in printed
     res = json.loads((out / "summary.json").read_text())

@@ -170,6 +170,10 @@ def test_tune_command_beats_grid_and_resumes(tmp_path, cam):
     path.write_text(yaml.safe_dump(config.to_dict(cfg)))
     out = tmp_path / "full"
     assert cli_main(["tune", str(path), "--out", str(out), "--no-progress"]) == 0
+    # Every step of the command ran the one program a notebook gets from
+    # compiled(cfg).grad with jnp.asarray(theta) (the earlier tests' calls): an
+    # optimizer output passed as is would carry its sharding into a second one.
+    assert compiled(cfg).grad._cache_size() == 1
     s = json.loads((out / "summary.json").read_text())
     assert s["tuned_beats_grid"] is True
     assert s["train_loss_tuned"] < s["grid_best_train_loss"] <= s["train_loss_initial"]
