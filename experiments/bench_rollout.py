@@ -67,10 +67,25 @@ def worker(args) -> dict:
     f = jax.jit(
         jax.vmap(lambda e, k: rollout(sc.arm, sc.target, e, k, frames=args.frames, settings=settings))
     )
+    import tempfile
+
+    # Cold: an empty persistent cache; warm: a new jit of the same function (a hit).
+    cache_dir = tempfile.mkdtemp(prefix="bench_rollout_cache.")
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     compiled = f.lower(eps, keys).compile()
     compile_s = time.perf_counter() - t0
+    g = jax.jit(
+        jax.vmap(lambda e, k: rollout(sc.arm, sc.target, e, k, frames=args.frames, settings=settings))
+    )
+    t0 = time.perf_counter()
+    g.lower(eps, keys).compile()
+    warm_s = time.perf_counter() - t0
+    import shutil
+
+    shutil.rmtree(cache_dir, ignore_errors=True)
     mem = compiled.memory_analysis()
     jax.block_until_ready(compiled(eps, keys))
     runs = []
@@ -88,6 +103,11 @@ def worker(args) -> dict:
         "frames": args.frames,
         "physics_steps": steps,
         "compile_s": compile_s,
+        "compile": {
+            "cold_s": compile_s,
+            "warm_s": warm_s,
+            "warm_is": "persistent-cache hit (trace + lower + load)",
+        },
         "run_s": run,
         "env_steps_per_s": steps / run,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -188,6 +208,10 @@ def main() -> None:
     if args.worker:
         print(json.dumps(c_python_loop(args) if args.c_loop else worker(args)))
         return
+    sys.path.insert(0, os.path.dirname(__file__))
+    from _bench_env import environment
+
+    env = environment()
     sizes = [int(s) for s in args.sizes.split(",")]
     cpu = _spawn(args, c_loop=True, frames=args.frames, c_episodes=args.c_episodes)
     print(f"MuJoCo C + Python-loop controller: {cpu['env_steps_per_s']:,.0f} env-steps/s", flush=True)
@@ -229,7 +253,15 @@ def main() -> None:
     from jaxservo import io
 
     io.write_json(
-        args.out, {"args": vars(args), "c_python_loop": cpu, "c_bare": list(bare.values()), "rows": rows}
+        args.out,
+        {
+            "benchmark": "bench_rollout",
+            "args": vars(args),
+            "c_python_loop": cpu,
+            "c_bare": list(bare.values()),
+            "rows": rows,
+            "environment": environment(started=env),
+        },
     )
     print(f"results: {args.out}")
 

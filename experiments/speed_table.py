@@ -2,8 +2,8 @@
 
   python experiments/speed_table.py [FILE.json ...] [--readme README.md]
 
-Reads the benchmark results given (default: results/bench_depth.json,
-results/bench_servo.json, results/bench_rollout.json, results/bench_face.json;
+Reads the benchmark results given (default: docs/bench/bench_depth.json,
+bench_servo.json, bench_rollout.json, bench_face.json, the committed results;
 a missing file is skipped with a note on stderr) and prints one Markdown block:
 per benchmark a table (what, batch, jaxservo's rate, each peer's rate and
 jaxservo's ratio to it, with "ahead" where the ratio is > 1 and "not yet"
@@ -48,7 +48,7 @@ bench_servo (experiments/bench_servo.py)::
 
     steps: int, numpy_steps_per_s: number, environment?, compile?,
     jaxservo: [{batch: int, steps_per_s: number, ratio_vs_numpy: number,
-                compile?, compile_s?: number, run_s?: number}]
+                method?: str, compile?, compile_s?: number, run_s?: number}]
 
 bench_rollout (experiments/bench_rollout.py)::
 
@@ -82,10 +82,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 DEFAULT_FILES = (
-    "results/bench_depth.json",
-    "results/bench_servo.json",
-    "results/bench_rollout.json",
-    "results/bench_face.json",
+    "docs/bench/bench_depth.json",
+    "docs/bench/bench_servo.json",
+    "docs/bench/bench_rollout.json",
+    "docs/bench/bench_face.json",
 )
 START = "<!-- speed-table:start -->"
 END = "<!-- speed-table:end -->"
@@ -426,9 +426,10 @@ def read_servo(doc: Doc) -> Table:
     rows = []
     for p in doc.rows("jaxservo"):
         cold, warm = _row_compile(doc, p)
+        method = doc.string(*p, "method", required=False)
         rows.append(
             Row(
-                f"free camera, {steps} steps",
+                f"free camera, {steps} steps" + (f", {_esc(method)}" if isinstance(method, str) else ""),
                 doc.integer(*p, "batch"),
                 doc.number(*p, "steps_per_s"),
                 {label: Cell(peer_rate, doc.number(*p, "ratio_vs_numpy"))},

@@ -322,10 +322,18 @@ def _triplet_well_posed(m: Array, d: Array) -> Array:
     computed on differences to keep float32 meaningful.
     """
     eps = jnp.finfo(m.dtype).eps
-    y = m / safe_norm(m, axis=-1, keepdims=True)
-    e1, e2, e3 = y[1] - y[0], y[2] - y[0], y[2] - y[1]
-    vol = jnp.abs(jnp.dot(y[0], jnp.cross(e1, e2)))
-    span2 = jnp.maximum(jnp.maximum(e1 @ e1, e2 @ e2), e3 @ e3)
+    # On scalars (a dot of 3-vectors under vmap becomes a library call).
+    rows = [[m[i, k] for k in range(3)] for i in range(3)]
+    y = []
+    for r in rows:
+        n2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        inv = jnp.where(n2 > 0, 1.0 / jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 0.0)
+        y.append([c * inv for c in r])
+    e1, e2, e3 = ([y[b][k] - y[a][k] for k in range(3)] for a, b in ((0, 1), (0, 2), (1, 2)))
+    cross = (e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0])
+    vol = jnp.abs(y[0][0] * cross[0] + y[0][1] * cross[1] + y[0][2] * cross[2])
+    sq = [v[0] * v[0] + v[1] * v[1] + v[2] * v[2] for v in (e1, e2, e3)]
+    span2 = jnp.maximum(jnp.maximum(sq[0], sq[1]), sq[2])
     flat = vol <= 1e3 * eps * span2
     d12, d13, d23 = d[0], d[1], d[2]
     slack = jnp.minimum(jnp.minimum(d12 + d13 - d23, d12 + d23 - d13), d13 + d23 - d12)

@@ -196,11 +196,15 @@ def pinv_apply(
 ) -> Array:
     """``pinv(L) e`` (6,) for ``L`` (2n, 6), ``e`` (2n,).
 
-    ``method="svd"``: :func:`pinv` (ViSP's thresholded SVD). ``method="normal"``:
-    solve ``(L^T L + damping^2 I) u = L^T e`` by unrolled elimination, about 4x
-    faster under ``vmap`` on CPU (no batched LAPACK call); it assumes ``L`` has
-    full column rank (true for three or more non-collinear points), drops no
-    singular value, and returns 0 where ``L^T L`` is singular.
+    ``method="svd"``: ``pinv(L) e`` of :func:`pinv` (ViSP's thresholded SVD),
+    computed by :func:`jaxservo._linalg.pinv_solve`: Householder QR where it
+    certifies that no singular value falls under ``rcond`` times the largest
+    (then the two are the same least-squares solution), the Jacobi SVD
+    elsewhere, and under ``vmap`` only for the elements that need it; about 35x
+    the SVD's rate on CPU. ``method="normal"``: solve ``(L^T L + damping^2 I) u
+    = L^T e`` by unrolled elimination; it assumes ``L`` has full column rank
+    (true for three or more non-collinear points), drops no singular value, and
+    returns 0 where ``L^T L`` is singular.
     """
     dims = {}
     check_shape("pinv_apply", "L", L, ("2n", 6), dims)

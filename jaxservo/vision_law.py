@@ -101,8 +101,10 @@ class VisionSettings(NamedTuple):
       settle_px: settling band [px] on the largest vertex pixel error.
       rcond: relative singular-value threshold of the pseudo-inverse.
       v_max, w_max: twist saturation [m/s], [rad/s] (uniform scaling).
-      pinv_method: ``"svd"`` (ViSP's thresholded SVD) or ``"normal"`` (normal
-        equations, ~4x cheaper; see :func:`jaxservo.ibvs.pinv_apply`).
+      pinv_method: ``"svd"`` (ViSP's thresholded SVD: computed by a certified
+        QR where no singular value is dropped, by the SVD elsewhere) or
+        ``"normal"`` (normal equations, no threshold; see
+        :func:`jaxservo.ibvs.pinv_apply`).
       depth_method: :func:`jaxservo.depth_from_face` method of the estimated
         depths: ``"paper"`` (the paper's two triplets, ~10x cheaper) or
         ``"refine"`` (least squares over the six distances, more accurate).
