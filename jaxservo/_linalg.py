@@ -200,20 +200,27 @@ def _pinv_matrix(A: Array, rcond: float) -> Array:
     eye = [[jnp.asarray(1.0 if i == j else 0.0, A.dtype) for i in range(m)] for j in range(m)]
     sols, bound = _pinv_qr(A, eye)
     P = jnp.stack([jnp.stack(s) for s in sols], axis=1)
-    return _fallback(bound * rcond < 1.0, P, lambda a: pinv_small(a, rcond=rcond), A)
+    return where_needed(bound * rcond < 1.0, P, lambda a: pinv_small(a, rcond=rcond), A)
 
 
-def _fallback(ok: Array, fast: Array, slow, *operands: Array) -> Array:
+def where_needed(ok: Array, fast: Array, slow, *operands: Array) -> Array:
     """``fast`` where ``ok``, else ``slow(*operands)``, run inside a ``while_loop``
     of at most one trip: under ``vmap`` it is computed only when some element
     of the batch needs it (a batched ``cond`` or ``where`` computes it for every
-    element, every time). The operands are zeroed where ``ok``, which also keeps
-    XLA from hoisting ``slow`` out of the loop as loop-invariant."""
+    element, every time). The operands are zeroed where ``ok`` (PRNG keys
+    through their key data), which also keeps XLA from hoisting ``slow`` out
+    of the loop as loop-invariant."""
+
+    def zero_where(done, a):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            data = jax.random.key_data(a)
+            zeroed = jnp.where(done, jnp.zeros_like(data), data)
+            return jax.random.wrap_key_data(zeroed, impl=jax.random.key_impl(a))
+        return jnp.where(done, jnp.zeros_like(a), a)
 
     def body(c):
         done, out = c
-        args = [jnp.where(done, jnp.zeros_like(a), a) for a in operands]
-        return jnp.ones_like(done), jnp.where(done, out, slow(*args))
+        return jnp.ones_like(done), jnp.where(done, out, slow(*(zero_where(done, a) for a in operands)))
 
     return jax.lax.while_loop(lambda c: ~c[0], body, (ok, fast))[1]
 
@@ -221,7 +228,7 @@ def _fallback(ok: Array, fast: Array, slow, *operands: Array) -> Array:
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
 def _pinv_solve(A: Array, b: Array, rcond: float) -> Array:
     (x,), bound = _pinv_qr(A, [[b[i] for i in range(A.shape[0])]])
-    return _fallback(bound * rcond < 1.0, jnp.stack(x), lambda a, c: pinv_small(a, rcond=rcond) @ c, A, b)
+    return where_needed(bound * rcond < 1.0, jnp.stack(x), lambda a, c: pinv_small(a, rcond=rcond) @ c, A, b)
 
 
 @_pinv_solve.defjvp
@@ -246,7 +253,7 @@ def pinv_solve(A: Array, b: Array, *, rcond: float) -> Array:
     SVD) wherever it certifies that no singular value is dropped:
     ``|A|_F |R^-1|_F rcond < 1`` bounds ``cond(A) = s_max / s_min`` from above
     (by at most a factor ``n``). Elsewhere (rank-deficient or nearly so, or not
-    finite) it falls back to the SVD (:func:`_fallback`: under ``vmap``, only
+    finite) it falls back to the SVD (:func:`where_needed`: under ``vmap``, only
     when some element needs it). Derivatives are those of the pseudo-inverse at
     constant rank (custom JVP; reverse mode transposes it).
     """

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxservo._checks import check_positive_int, check_shape
+from jaxservo._linalg import where_needed
 
 Array = jax.Array
 
@@ -146,7 +147,15 @@ def pixel_noise(key: Array, uv: Array, sigma: Array | float) -> Array:
     """``uv`` ``(..., 2)`` [px] plus i.i.d. Gaussian noise of standard deviation ``sigma`` [px]
     drawn from ``key``."""
     check_shape("pixel_noise", "uv", uv, (..., 2))
-    return uv + sigma * jax.random.normal(key, uv.shape, uv.dtype)
+    sigma = jnp.asarray(sigma, uv.dtype)
+    if jnp.ndim(sigma) != 0:
+        return uv + sigma * jax.random.normal(key, uv.shape, uv.dtype)
+    # Drawn only where sigma != 0 (under vmap: when some element has noise), so a
+    # batch of exact or rounded pixels does not pay for the generator.
+    noise = where_needed(
+        sigma == 0, jnp.zeros_like(uv), lambda k, s: s * jax.random.normal(k, uv.shape, uv.dtype), key, sigma
+    )
+    return uv + noise
 
 
 def in_view(camera: Camera, p_c: Array, *, z_min: float = 1e-3, margin: float = 0.0) -> Array:
