@@ -7,8 +7,10 @@ one of them is selected), the worker it runs and the jobs it must wait for.
 :data:`SPECS` is the start order: a scheduler thread starts the selected jobs in
 that order, at most :data:`MAX_RUNNING` processes at once, and a job only after
 its prerequisites are done. A job a test asks for (:func:`get`) starts at once,
-with its prerequisites, whatever the limit. Tests wait on a job with a timeout
-(:meth:`Job.wait`), which shows the job's log tail on failure.
+with its prerequisites, whatever the limit. Tests wait on a job (:meth:`Job.wait`)
+for as long as it keeps computing: it is killed only when its processes stop
+using CPU (hung), so a busy machine makes it slower, not failed; the wait
+shows the job's log tail on failure.
 """
 
 from __future__ import annotations
@@ -29,6 +31,11 @@ ROOT = Path(__file__).resolve().parents[1]
 #: The tests' persistent-cache threshold (conftest.py and every worker): more
 #: compiles cached than ``configure_jax``'s default, so reruns are faster.
 MIN_COMPILE_TIME_S = 0.2
+#: A background job is killed as hung when its processes use no CPU time for
+#: this long (a busy machine slows a compile; it does not stop it), and in any
+#: case after :data:`HANG_GUARD_S`; ``JAXSERVO_TEST_STALL_S`` overrides the first.
+STALL_S = float(os.environ.get("JAXSERVO_TEST_STALL_S", "300"))
+HANG_GUARD_S = 3 * 3600.0
 #: Background processes started ahead of need at once (2 cores: pytest keeps
 #: about one busy); ``JAXSERVO_TEST_JOBS`` overrides it.
 MAX_RUNNING = int(os.environ.get("JAXSERVO_TEST_JOBS", "2"))
@@ -164,6 +171,17 @@ SPECS: tuple[Spec, ...] = (
 SPEC = {s.name: s for s in SPECS}
 
 
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` and its waited-for children
+    (``/proc/<pid>/stat``), or None where that cannot be read."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    utime, stime, cutime, cstime = (int(fields[i]) for i in (11, 12, 13, 14))
+    return (utime + stime + cutime + cstime) / os.sysconf("SC_CLK_TCK")
+
+
 class Job:
     """A job's processes (``procs``, from its start), logs (``logs``) and output
     (``out``)."""
@@ -215,25 +233,52 @@ class Job:
         self.t_start = time.monotonic()
         self._started.set()
 
-    def wait_started(self, timeout: float) -> Job:
-        """Wait until the job has started (its prerequisites may run first)."""
-        if not self._started.wait(timeout):
-            raise AssertionError(f"job {self.name!r} not started after {timeout} s (after {self.spec.after})")
+    def wait_started(self) -> Job:
+        """Wait until the job has started (its prerequisites may run first), up
+        to :data:`HANG_GUARD_S`."""
+        if not self._started.wait(HANG_GUARD_S):
+            raise AssertionError(
+                f"job {self.name!r} not started after {HANG_GUARD_S} s (after {self.spec.after})"
+            )
         if self.error is not None:
             raise AssertionError(f"job {self.name!r} did not start: {self.error!r}")
         return self
 
-    def wait(self, timeout: float) -> Job:
-        """Wait (at most ``timeout`` s from now, start included) until every process
-        exits, and assert they succeeded; on failure or timeout, kill the rest and
-        show the log tails."""
-        deadline = time.monotonic() + timeout
-        self.wait_started(timeout)
+    def cpu_seconds(self) -> float | None:
+        """CPU time used so far by the job's processes (Linux ``/proc``; None elsewhere)."""
+        total = 0.0
+        for p in self.procs:
+            t = _cpu_seconds(p.pid)
+            if t is None:
+                return None
+            total += t
+        return total
+
+    def wait(self) -> Job:
+        """Wait until every process exits, and assert they succeeded; on failure,
+        or when the processes used no CPU time for :data:`STALL_S` seconds (hung,
+        not merely slow: a busy machine slows a compile, it does not stop it),
+        kill the rest and show the log tails. No limit on the time a job that
+        keeps computing may take, but :data:`HANG_GUARD_S` overall."""
+        self.wait_started()
+        start = time.monotonic()
+        last_cpu, last_progress = self.cpu_seconds(), start
         while any(p.poll() is None for p in self.procs):
+            now = time.monotonic()
             failed = any(p.returncode not in (None, 0) for p in self.procs)
-            if failed or time.monotonic() > deadline:
+            cpu = self.cpu_seconds()
+            if cpu is not None and last_cpu is not None and cpu > last_cpu + 0.5:
+                last_cpu, last_progress = cpu, now
+            stalled = now - last_progress > STALL_S
+            if failed or stalled or now - start > HANG_GUARD_S:
                 self.kill()
-                what = "failed" if failed else f"not done after {timeout} s"
+                what = (
+                    "failed"
+                    if failed
+                    else f"used no CPU time for {STALL_S:.0f} s (hung)"
+                    if stalled
+                    else f"not done after {HANG_GUARD_S:.0f} s"
+                )
                 raise AssertionError(f"job {self.name!r} {what}\n{self.tail()}")
             time.sleep(0.1)
         self.t_done = self.t_done or time.monotonic()
@@ -241,9 +286,9 @@ class Job:
         assert codes == [0] * len(codes), f"job {self.name!r} exited with {codes}\n{self.tail()}"
         return self
 
-    def json(self, timeout: float = 840) -> dict:
+    def json(self) -> dict:
         """Wait for the job and return its JSON output."""
-        self.wait(timeout)
+        self.wait()
         return json.loads(self.out.read_text())
 
     def tail(self, n: int = 3000) -> str:

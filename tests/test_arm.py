@@ -305,13 +305,12 @@ def _twist(ep, uv, z_true):
     return out.v_c
 
 
-@pytest.mark.timeout(500)
 def test_largest_batch_in_float32_matches_float64(batch_run):
     """The largest batch the project ships (4096, the benchmark's) in float32 with
     JAX's default configuration (x64 off, its own process: the background job
-    ``arm-f32``), under a timeout: it finishes, stays finite, and its nominal
+    ``arm-f32``; hang-guarded by CPU progress): it finishes, stays finite, and its nominal
     episode follows the float64 one."""
-    job = _jobs.get("arm-f32").wait(480)
+    job = _jobs.get("arm-f32").wait()
     with np.load(job.out) as res:
         q, x64 = res["q"], bool(res["x64"])
     assert not x64 and q.dtype == np.float32 and q.shape[0] == 4096

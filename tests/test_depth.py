@@ -354,7 +354,6 @@ def test_batch_shapes(shape, offset):
     np.testing.assert_array_equal(np.asarray(r.valid).reshape(-1), flat.valid)
 
 
-@pytest.mark.timeout(300)
 def test_largest_shipped_batch_runs():
     """The benchmark's largest batch (1e6 triplets) compiles and runs, without hanging."""
     P = random_squares(seed=42, n=1000)

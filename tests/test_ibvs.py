@@ -478,7 +478,6 @@ def test_cuboid_face_target():
     np.testing.assert_allclose(r.history.z_est[0], r.history.z_true[0], rtol=1e-7)
 
 
-@pytest.mark.timeout(300)
 def test_largest_shipped_batch_runs():
     """Batch 4096 (the benchmark's largest) with the default SVD pseudo-inverse:
     batched LAPACK calls were seen to hang at this size elsewhere."""

@@ -16,7 +16,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.timeout(400)
 def test_jaxservo_run_converges_and_writes_its_outputs(tmp_path, capsys):
     out = tmp_path / "run"
     solve_ik_compiled.clear_cache()

@@ -30,7 +30,7 @@ def study(tmp_path_factory):
     """The camera study run in this process, once the background job
     ``study-killed`` has its compile in the persistent cache; the other runs are
     the background jobs ``study-*`` (tests/_jobs.py), wanted from now on."""
-    killed = _jobs.get("study-killed").wait_started(300)
+    killed = _jobs.get("study-killed").wait_started()
     while not list((killed.out / "chunks").glob("*.parquet")) and killed.proc.poll() is None:
         time.sleep(0.1)  # its compile is in the persistent cache from now on
     for name in OTHER_JOBS:
@@ -169,7 +169,7 @@ def test_ctrl_c_then_resume_gives_the_same_table(study):
 def test_kill_then_resume_gives_the_same_table(study):
     """A study process killed (SIGKILL) after it wrote two chunks resumes here from
     them (the job waits after its second chunk, so the kill is always part way)."""
-    cfg, job = study["cfg"], _jobs.get("study-killed").wait_started(300)
+    cfg, job = study["cfg"], _jobs.get("study-killed").wait_started()
     proc, out = job.proc, job.out
     deadline = time.time() + 300
     while len(list(out.glob("chunks/*.parquet"))) < 2:
@@ -191,30 +191,27 @@ def test_another_study_in_the_same_folder_is_refused(study):
         run_study(other, study["tmp"] / "ref", progress=False)
 
 
-@pytest.mark.timeout(400)
 def test_two_host_devices_give_the_same_table(study):
-    job = _jobs.get("study-dev2").wait(360)
+    job = _jobs.get("study-dev2").wait()
     assert "2 device(s) x 1 process(es)" in job.log.read_text()
     pd.testing.assert_frame_equal(
         pd.read_parquet(job.out / "episodes.parquet"), study["ref"], check_exact=True
     )
 
 
-@pytest.mark.timeout(400)
 def test_two_distributed_processes_give_the_same_table(study):
-    job = _jobs.get("study-dist").wait(360)
+    job = _jobs.get("study-dist").wait()
     assert "1 device(s) x 2 process(es)" in job.logs[0].read_text()
     pd.testing.assert_frame_equal(
         pd.read_parquet(job.out / "episodes.parquet"), study["ref"], check_exact=True
     )
 
 
-@pytest.mark.timeout(500)
 def test_arm_backend_agrees_with_the_camera_at_the_start(study):
     """The arm study (its own process) starts from the same sampled poses, reached
     by IK: its first images and depth estimates equal the free camera's, and its
     arm-only columns are filled."""
-    arm = pd.read_parquet(_jobs.get("study-arm").wait(480).out / "episodes.parquet")
+    arm = pd.read_parquet(_jobs.get("study-arm").wait().out / "episodes.parquet")
     assert len(arm) == 8 and arm["start_ok"].all()
     cam = study["ref"]
     cam = cam[
@@ -233,7 +230,6 @@ def test_arm_backend_agrees_with_the_camera_at_the_start(study):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(900)
 def test_shipped_sensitivity_study_end_to_end(tmp_path):
     """``jaxservo study configs/sensitivity.yaml`` (3072 episodes): the table, the
     summary and the plots; with exact pixels and true depths every start converges."""

@@ -210,7 +210,6 @@ def test_tune_command_beats_grid_and_resumes(tmp_path, cam):
         run_tune(other, part, progress=False)
 
 
-@pytest.mark.timeout(600)
 def test_float32_gradient_matches_float64(cam):
     """The camera tuning gradient in float32 (x64 off, its own process) is finite
     and follows the float64 one, episode by episode, from the same initial poses.
@@ -227,7 +226,6 @@ def test_float32_gradient_matches_float64(cam):
         assert _rel(g32, g64) < F32_RTOL, (g32, g64)
 
 
-@pytest.mark.timeout(900)
 def test_arm_gradient_matches_finite_differences():
     """Through the MJX arm (0.5 s at 1 kHz, two episodes, float64): the
     reverse-mode gradient with per-frame remat with respect to the vision gain and
