@@ -252,6 +252,15 @@ def _materialize(z: Array, valid: Array) -> tuple[Array, Array]:
     return zv[:-1], zv[-1] > 0.5
 
 
+def feature_error(camera: Camera, uv: Array, uv_star: Array) -> Array:
+    """``e = s - s*`` (8,): the normalized-coordinate difference of the pixels
+    ``uv`` and ``uv_star`` (4, 2), as ``(uv - uv*) / f``, so that equal pixels
+    give exactly zero (``normalize(uv) - normalize(uv*)`` can differ by an ulp
+    wherever XLA evaluates the two normalizations in different kernels)."""
+    d = uv - uv_star
+    return jnp.stack([d[:, 0] / camera.fx, d[:, 1] / camera.fy], axis=-1).reshape(-1)
+
+
 def _model(episode) -> tuple[Camera, Array, Array]:
     cam = episode.camera_model
     z_const = jnp.mean(episode.z_star) if episode.z_const is None else episode.z_const
@@ -270,7 +279,7 @@ def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: A
     Z = depths_of(episode.depth_source, z_true=z_true, z_est=z_est, z_const=z_const)
     L_now = interaction_estimate("current", xy, xy_star, Z, episode.z_star)
     L_hat = interaction_estimate(episode.interaction, xy, xy_star, Z, episode.z_star, L_first)
-    return (xy - xy_star).reshape(-1), L_hat, L_now, z_est, valid
+    return feature_error(cam, uv, episode.uv_star), L_hat, L_now, z_est, valid
 
 
 def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:
@@ -292,8 +301,7 @@ def vision_step(
     latency = jnp.zeros((), bool) if episode.latency is None else episode.latency
     uv_used = jnp.where(latency, state.uv_held, uv)
     z_used = jnp.where(latency, state.z_held, z_true)
-    cam, xy_star, _ = _model(episode)
-    e_now = (normalize(cam, uv) - xy_star).reshape(-1)
+    e_now = feature_error(episode.camera_model, uv, episode.uv_star)
     err = jnp.sum(e_now * e_now)
     done = state.done | (err < settings.threshold)
     e, L_hat, _, z_est, valid = _law(episode, settings, uv_used, z_used, state.L_first)
