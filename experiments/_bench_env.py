@@ -199,6 +199,7 @@ def jax_cache(mode: str):
     if mode not in ("temp", "none"):
         raise ValueError(f"jax cache mode must be 'temp' or 'none', got {mode!r}")
     cache_dir = tempfile.mkdtemp(prefix="jaxservo_bench_cache.") if mode == "temp" else None
+    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
     if cache_dir is not None:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -206,4 +207,11 @@ def jax_cache(mode: str):
         yield cache_dir
     finally:
         if cache_dir is not None:
+            # Compiles after the block neither write into the removed directory
+            # nor land in the temporary cache.
+            from jax.experimental.compilation_cache import compilation_cache
+
+            jax.config.update("jax_compilation_cache_dir", before[0])
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+            compilation_cache.reset_cache()
             shutil.rmtree(cache_dir, ignore_errors=True)

@@ -27,6 +27,8 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
@@ -64,37 +66,34 @@ def worker(args) -> dict:
     cfg, sc, eps, ok, keys = _scenario(jax, args.batch)
     settings = cfg.settings()
     n = settings.steps_per_frame(sc.arm.dt)
-    f = jax.jit(
-        jax.vmap(lambda e, k: rollout(sc.arm, sc.target, e, k, frames=args.frames, settings=settings))
-    )
-    import tempfile
+    sys.path.insert(0, os.path.dirname(__file__))
+    from _bench_env import jax_cache
+
+    def make():
+        return jax.jit(
+            jax.vmap(lambda e, k: rollout(sc.arm, sc.target, e, k, frames=args.frames, settings=settings))
+        )
 
     # Cold: an empty persistent cache; warm: a new jit of the same function (a hit).
-    cache_dir = tempfile.mkdtemp(prefix="bench_rollout_cache.")
-    jax.config.update("jax_compilation_cache_dir", cache_dir)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t0 = time.perf_counter()
-    compiled = f.lower(eps, keys).compile()
-    compile_s = time.perf_counter() - t0
-    g = jax.jit(
-        jax.vmap(lambda e, k: rollout(sc.arm, sc.target, e, k, frames=args.frames, settings=settings))
-    )
-    t0 = time.perf_counter()
-    g.lower(eps, keys).compile()
-    warm_s = time.perf_counter() - t0
-    import shutil
-
-    shutil.rmtree(cache_dir, ignore_errors=True)
-    mem = compiled.memory_analysis()
-    jax.block_until_ready(compiled(eps, keys))
-    runs = []
-    for _ in range(args.repeats):
+    # Everything that compiles runs inside, before the cache is removed.
+    with jax_cache("temp"):
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(eps, keys))
-        runs.append(time.perf_counter() - t0)
-    run = min(runs)
-    steps = args.batch * args.frames * n
+        compiled = make().lower(eps, keys).compile()
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        make().lower(eps, keys).compile()
+        warm_s = time.perf_counter() - t0
+        mem = compiled.memory_analysis()
+        jax.block_until_ready(compiled(eps, keys))
+        runs = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(compiled(eps, keys))
+            runs.append(time.perf_counter() - t0)
+        run = min(runs)
+        steps = args.batch * args.frames * n
+        finite = bool(np.isfinite(np.asarray(out.history.q)).all())
     return {
         "backend": "mjx",
         "flag": args.flag,
@@ -114,7 +113,7 @@ def worker(args) -> dict:
         "rss_before_compile_mb": rss0 / 1024,
         "xla_temp_mb": mem.temp_size_in_bytes / 2**20 if mem is not None else None,
         "episodes_ok": int(ok.sum()),
-        "finite": bool(jax.numpy.isfinite(out.history.q).all()),
+        "finite": finite,
     }
 
 
@@ -147,7 +146,6 @@ def c_python_loop(args) -> dict:
 def c_bare(sizes, steps: int) -> list[dict]:
     """MuJoCo C's bare step (mujoco.rollout, 2 threads, zero control)."""
     import mujoco
-    import numpy as np
     from mujoco import rollout
 
     from jaxservo.arm import HOME_Q, load_mj_model
