@@ -58,12 +58,18 @@ bench_rollout (experiments/bench_rollout.py)::
             c_bare_env_steps_per_s: number, ratio_vs_c_bare: number,
             ratio_vs_c_python_loop: number, compile?}]
 
-generic (bench_face.json, which no script writes yet, and any other file)::
+generic (bench_face.json, written by experiments/bench_face.py, and any other file)::
 
     what: str, unit: str, environment?, compile?,
     peers: {key: {name: str, rate: number}},
     jaxservo: [{batch: int, rate: number, ratios: {key: number} (one per peer),
-                dtype?: str, compile?}]
+                method?: str, dtype?: str, compile?}]
+    accuracy_what?: str,
+    accuracy?: {name: {median?: number | null, p99?: number | null,
+                       worst?: number | null, valid?: int, problems?: int}}
+
+A generic row is labelled by its ``method`` and ``dtype`` (those present), else
+by ``what``.
 
 A row's own ``compile`` (or, in bench_rollout, ``mjx.compile``) is shown in its
 row; otherwise its ``compile_s`` as the cold time; a top-level ``compile`` is
@@ -492,10 +498,37 @@ def read_generic(doc: Doc) -> Table:
         doc.obj(*p, "ratios")
         cells = {info[k][0]: Cell(info[k][1], doc.number(*p, "ratios", k)) for k in peers}
         cold, warm = _row_compile(doc, p)
-        dtype = doc.string(*p, "dtype", required=False)
-        rows.append(Row(dtype or what, doc.integer(*p, "batch"), doc.number(*p, "rate"), cells, cold, warm))
+        label = " ".join(
+            x
+            for x in (doc.string(*p, "method", required=False), doc.string(*p, "dtype", required=False))
+            if x
+        )
+        rows.append(Row(label or what, doc.integer(*p, "batch"), doc.number(*p, "rate"), cells, cold, warm))
     labels = [info[k][0] for k in peers]
-    return Table(what, doc.file, unit, labels, rows, _top_compile_note(doc), machine_line(doc))
+    notes = _generic_accuracy_note(doc) + _top_compile_note(doc)
+    return Table(what, doc.file, unit, labels, rows, notes, machine_line(doc))
+
+
+def _generic_accuracy_note(doc: Doc) -> list[str]:
+    acc = doc.obj("accuracy", required=False) or {}
+    parts = []
+    for k in acc:
+        a = ("accuracy", k)
+        doc.obj(*a)
+        bits = []
+        for q in ("median", "p99", "worst"):
+            v = doc.number(*a, q, required=False)
+            if v is not None:
+                bits.append(f"{q} {fmt_err(v)}")
+        valid = doc.integer(*a, "valid", required=False)
+        if valid is not None:
+            n = doc.integer(*a, "problems", required=False)
+            bits.append(f"{valid} valid" + (f" of {n}" if n is not None else ""))
+        parts.append(f"{k}: " + ", ".join(bits))
+    if not parts:
+        return []
+    what = doc.string("accuracy_what", required=False) or "relative depth error"
+    return [f"Accuracy ({what}): " + "; ".join(parts) + "."]
 
 
 READERS = {"bench_depth": read_depth, "bench_servo": read_servo, "bench_rollout": read_rollout}

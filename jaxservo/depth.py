@@ -42,10 +42,15 @@ _TRIPLET_PAIRS = ((0, 1), (0, 2), (1, 2))
 NEWTON_ITERATIONS = 2
 #: Default number of Newton iterations from the paper's naive start.
 NAIVE_ITERATIONS = 50
-#: Default number of Levenberg-Marquardt iterations of the face refinement.
-FACE_ITERATIONS = 20
+#: Default number of descent steps of the face refinement (:func:`refine_face`):
+#: measured on rounded pixels, 2 steps and the Newton polish leave 97.8 % of faces
+#: at a stationary point (|gradient| < 1e-12), 3 steps 98.9 %.
+FACE_ITERATIONS = 2
 #: Exact Newton steps on the least-squares gradient that finish the face refinement.
-NEWTON_POLISH = 2
+NEWTON_POLISH = 3
+#: Smallest Levenberg-Marquardt damping of the face refinement's descent steps,
+#: once a step has failed (it starts undamped).
+_FACE_MU_MIN = 1e-3
 #: Default ``label_tol_px`` of :func:`depth_from_face` [px]: how far a vertex may
 #: bend its corner of the quadrilateral 1 -> 2 -> 4 -> 3 the wrong way (rounding
 #: and about 1 px of noise on a nearly edge-on face) before the labels are taken
@@ -75,8 +80,9 @@ class DepthResult(NamedTuple):
       iterations: () int32, iterations taken by the chosen candidate.
       candidates: (K, n) candidate depths [m].
       candidate_valid: (K,) bool; triplets: the candidate converged to an exact
-        root with positive depths; faces: the candidate (possibly an unpolished
-        closed-form start, when rounded pixels leave no exact root) has positive depths.
+        root with positive depths; faces: the candidate (for ``method="refine"``
+        the unpolished closed form, possibly the nearest real point where rounded
+        pixels leave no exact root) has positive depths.
     """
 
     z: Array
@@ -536,69 +542,252 @@ def face_gradient(z: Array, theta) -> Array:
     return jax.grad(lambda zz: 0.5 * jnp.sum(distance_residual(zz, m, d, FACE_PAIRS) ** 2))(z)
 
 
+# The face solver is written on scalars, like jaxservo.p3p: rays are 3-tuples (the
+# third entry may be the Python float 1.0, as for the rays of pixels), depths
+# 4-tuples, symmetric 4x4 matrices 10-tuples of their upper triangle in _SYM4
+# order, so that under vmap every operation is element-wise over the batch.
+#
+# XLA's CPU compiler fuses element-wise ops into the kernels that consume them and
+# re-derives a cheap value (adds, multiplies, selects) inside every kernel that
+# uses it, while it computes an expensive one (a division, a square root) once and
+# stores it. Without care a Newton step, whose matrix entries feed a determinant,
+# four solutions and three trial costs, is re-derived a dozen times over, reading
+# the batch's arrays anew each time. _Keep marks the values worth storing: it
+# divides them by a run-time 1 (exact), which the compiler counts as expensive.
+_SYM4 = tuple((i, j) for i in range(4) for j in range(i, 4))
+_SYM4_AT = {**{p: k for k, p in enumerate(_SYM4)}, **{(j, i): k for k, (i, j) in enumerate(_SYM4)}}
+
+
+class _Keep:
+    """Store values once (see above): ``keep(values)`` for a tuple of floats,
+    ``keep.flag(b)`` for a bool."""
+
+    def __init__(self, x):
+        dtype = jnp.result_type(x)
+        # 1, unless x is NaN (then 1 + eps: garbage in, a harmless ulp off), which
+        # the compiler cannot know.
+        self.one = jnp.where(jnp.isnan(x), 1.0 + jnp.finfo(dtype).eps, 1.0).astype(dtype)
+        self.dtype = dtype
+
+    def __call__(self, values):
+        return tuple(v / self.one for v in values)
+
+    def flag(self, b):
+        return (b.astype(self.dtype) / self.one) > 0.5
+
+
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _pair_difference(z, rows, i, j):
+    return tuple(z[i] * rows[i][c] - z[j] * rows[j][c] for c in range(3))
+
+
+def _face_cost(z, rows, d):
+    """``0.5 sum (|z_i m_i - z_j m_j| - d_ij)^2`` over :data:`FACE_PAIRS`, scalars."""
+    cost = 0.0
+    for k, (i, j) in enumerate(FACE_PAIRS):
+        dv = _pair_difference(z, rows, i, j)
+        r = jnp.sqrt(_dot3(dv, dv)) - d[k]
+        cost = cost + r * r
+    return 0.5 * cost
+
+
+def _face_system(z, rows, d, mm, tiny, gradient_only=False):
+    """The six-distance least squares at ``z`` on scalars: ``(g, newton, gauss_newton,
+    cost, max_abs_residual)``. With residuals ``r_k = |D_k| - d_k``, ``D_k = z_i m_i -
+    z_j m_j`` and ``u_k = D_k / |D_k|``, the Jacobian row of pair k is ``J_ki = u_k.m_i``,
+    ``J_kj = -u_k.m_j``; ``g = J^T r``, Gauss-Newton ``J^T J``, and the exact Hessian adds
+    ``sum_k r_k / |D_k| A_k^T (I - u_k u_k^T) A_k`` with ``A_k = [m_i, -m_j]``, whose
+    entries are ``(m_i.m_i - J_ki^2)``, ``-(m_i.m_j + J_ki J_kj)``, ``(m_j.m_j - J_kj^2)``
+    (``mm`` holds the ``m_i.m_j`` in :data:`_SYM4` order)."""
+    g = [0.0] * 4
+    newton = [0.0] * 10
+    gauss = [0.0] * 10
+    cost, rmax = 0.0, 0.0
+    for k, (i, j) in enumerate(FACE_PAIRS):
+        dv = _pair_difference(z, rows, i, j)
+        n2 = _dot3(dv, dv)
+        # 1 / |D_k|, from the sum taken in another order: the compiler stores rho,
+        # and re-derives n2 in each kernel instead of storing it too (see _Keep).
+        rho = jax.lax.rsqrt(jnp.maximum(dv[2] * dv[2] + dv[1] * dv[1] + dv[0] * dv[0], tiny))
+        r = n2 * rho - d[k]
+        a = _dot3(dv, rows[i]) * rho
+        b = -_dot3(dv, rows[j]) * rho
+        g[i] = g[i] + a * r
+        g[j] = g[j] + b * r
+        rmax = jnp.maximum(rmax, jnp.abs(r))
+        if gradient_only:
+            continue
+        cost = cost + r * r
+        w = r * rho
+        ii, jj, ij = _SYM4_AT[(i, i)], _SYM4_AT[(j, j)], _SYM4_AT[(i, j)]
+        aa, bb, ab = a * a, b * b, a * b
+        gauss[ii] = gauss[ii] + aa
+        gauss[jj] = gauss[jj] + bb
+        gauss[ij] = ab
+        newton[ii] = newton[ii] + aa + w * (mm[ii] - aa)
+        newton[jj] = newton[jj] + bb + w * (mm[jj] - bb)
+        newton[ij] = ab - w * (mm[ij] + ab)
+    return tuple(g), tuple(newton), tuple(gauss), 0.5 * cost, rmax
+
+
+def _solve_spd4(H, b, rtol, keep=None):
+    """``x = H^-1 b`` for a symmetric 4x4 ``H`` (10-tuple, :data:`_SYM4` order) by the
+    adjugate (Laplace expansion in 2x2 minors: one division). Returns ``(x, ok)``:
+    ``ok`` where ``H`` is positive definite (positive leading minors, the
+    determinant above ``rtol`` times the product of the diagonal) and ``x`` finite;
+    ``x`` is zero elsewhere."""
+    h = [[H[_SYM4_AT[(i, j)]] for j in range(4)] for i in range(4)]
+    s0 = h[0][0] * h[1][1] - h[0][1] * h[1][0]
+    s1 = h[0][0] * h[1][2] - h[0][2] * h[1][0]
+    s2 = h[0][0] * h[1][3] - h[0][3] * h[1][0]
+    s3 = h[0][1] * h[1][2] - h[0][2] * h[1][1]
+    s4 = h[0][1] * h[1][3] - h[0][3] * h[1][1]
+    s5 = h[0][2] * h[1][3] - h[0][3] * h[1][2]
+    c5 = h[2][2] * h[3][3] - h[2][3] * h[3][2]
+    c4 = h[2][1] * h[3][3] - h[2][3] * h[3][1]
+    c3 = h[2][1] * h[3][2] - h[2][2] * h[3][1]
+    c2 = h[2][0] * h[3][3] - h[2][3] * h[3][0]
+    c1 = h[2][0] * h[3][2] - h[2][2] * h[3][0]
+    c0 = h[2][0] * h[3][1] - h[2][1] * h[3][0]
+    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    # The adjugate's upper triangle (symmetric, as H is); its (3, 3) entry is the
+    # leading 3x3 minor.
+    adj = {
+        (0, 0): h[1][1] * c5 - h[1][2] * c4 + h[1][3] * c3,
+        (0, 1): -h[0][1] * c5 + h[0][2] * c4 - h[0][3] * c3,
+        (0, 2): h[3][1] * s5 - h[3][2] * s4 + h[3][3] * s3,
+        (0, 3): -h[2][1] * s5 + h[2][2] * s4 - h[2][3] * s3,
+        (1, 1): h[0][0] * c5 - h[0][2] * c2 + h[0][3] * c1,
+        (1, 2): -h[3][0] * s5 + h[3][2] * s2 - h[3][3] * s1,
+        (1, 3): h[2][0] * s5 - h[2][2] * s2 + h[2][3] * s1,
+        (2, 2): h[3][0] * s4 - h[3][1] * s2 + h[3][3] * s0,
+        (2, 3): -h[2][0] * s4 + h[2][1] * s2 - h[2][3] * s0,
+        (3, 3): h[2][0] * s3 - h[2][1] * s1 + h[2][2] * s0,
+    }
+    diag = h[0][0] * h[1][1] * h[2][2] * h[3][3]
+    ok = (h[0][0] > 0) & (s0 > 0) & (adj[(3, 3)] > 0) & (det > rtol * diag)
+    # 1 / det, 0 where H is not positive definite: the test rides on the division,
+    # which the compiler computes once (see _Keep).
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
+    if keep is not None:
+        (inv,) = keep((inv,))
+    x = [sum(adj[(min(i, j), max(i, j))] * b[j] for j in range(4)) * inv for i in range(4)]
+    if keep is not None:
+        x = keep(x)
+    ok = (inv != 0) & jnp.isfinite(x[0] + x[1] + x[2] + x[3])
+    return [jnp.where(ok, xi, 0.0) for xi in x], ok
+
+
+def _max4(v):
+    return jnp.maximum(jnp.maximum(jnp.abs(v[0]), jnp.abs(v[1])), jnp.maximum(jnp.abs(v[2]), jnp.abs(v[3])))
+
+
+def _refine_scalar(z, rows, d, iterations: int, polish: int, cost=None):
+    """:func:`refine_face` on scalars: ``z`` 4 depths, ``rows`` 4 ray 3-tuples, ``d``
+    6 distances, ``cost`` the start's :func:`_face_cost` if known. Returns ``(z
+    (4-tuple), used (), max_abs_residual ())``."""
+    dtype = jnp.result_type(rows[0][0], z[0])
+    eps = jnp.finfo(dtype).eps
+    tiny = jnp.finfo(dtype).tiny
+    rtol = 64 * eps
+    keep = _Keep(rows[0][0])
+    mm = tuple(_dot3(rows[i], rows[j]) for i, j in _SYM4)
+
+    def moved(z, dz):
+        return _max4(dz) > 4 * eps * _max4(z)
+
+    def descent(_, carry):
+        # An exact Newton step, a Levenberg-Marquardt step (Gauss-Newton damped by
+        # mu diag(J^T J)) and half of it: keep the one of lowest cost, if it lowers
+        # the cost. mu shrinks tenfold after a step and grows tenfold (from
+        # _FACE_MU_MIN) after none.
+        z, cost, mu, used = carry
+        g, newton, gauss, _, _ = _face_system(z, rows, d, mm, tiny)
+        ridge = eps * (gauss[0] + gauss[4] + gauss[7] + gauss[9])
+        gauss = tuple(x * (1 + mu) + ridge if i == j else x for x, (i, j) in zip(gauss, _SYM4, strict=True))
+        minus_g = [-x for x in g]
+        dn, okn = _solve_spd4(newton, minus_g, rtol, keep)
+        dg, okg = _solve_spd4(gauss, minus_g, rtol, keep)
+        best_c, best_dz, take = cost, [jnp.zeros_like(x) for x in z], jnp.zeros((), bool)
+        for dz, ok in ((dn, okn), (dg, okg), ([0.5 * x for x in dg], okg)):
+            (c,) = keep((_face_cost(tuple(z[i] + dz[i] for i in range(4)), rows, d),))
+            better = ok & (c < best_c)
+            best_c = jnp.where(better, c, best_c)
+            best_dz = [jnp.where(better, x, y) for x, y in zip(dz, best_dz, strict=True)]
+            take = take | better
+        z_new = keep(tuple(z[i] + best_dz[i] for i in range(4)))
+        mu = jnp.where(take, 0.1 * mu, jnp.maximum(10.0 * mu, _FACE_MU_MIN))
+        return z_new, best_c, mu, used + (take & moved(z, best_dz)).astype(jnp.int32)
+
+    def newton(carry):
+        # An exact Newton step, kept where it lowers the gradient's norm: where the
+        # cost no longer resolves progress, this reaches the stationary point.
+        z, g2, used = carry
+        g, newton, _, _, _ = _face_system(z, rows, d, mm, tiny)
+        dz, ok = _solve_spd4(newton, [-x for x in g], rtol, keep)
+        z_new = tuple(z[i] + dz[i] for i in range(4))
+        g_new = _face_system(z_new, rows, d, mm, tiny, gradient_only=True)[0]
+        (g2_new,) = keep((sum(x * x for x in g_new),))
+        take = keep.flag(ok & (g2_new < g2))
+        used = used + (take & moved(z, dz)).astype(jnp.int32)
+        z = keep(tuple(jnp.where(take, a, b) for a, b in zip(z_new, z, strict=True)))
+        return z, jnp.where(take, g2_new, g2), used
+
+    if cost is None:
+        z = keep(tuple(z))
+        (cost,) = keep((_face_cost(z, rows, d),))
+    carry = (z, cost, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
+    with jax.named_scope("face_descent"):
+        if iterations <= 8:
+            for it in range(iterations):
+                carry = descent(it, carry)
+        else:
+            carry = jax.lax.fori_loop(0, iterations, descent, carry)
+    z, _, _, used = carry
+    with jax.named_scope("face_newton"):
+        (g2,) = keep((sum(x * x for x in _face_system(z, rows, d, mm, tiny, gradient_only=True)[0]),))
+        carry = (z, g2, used)
+        for _ in range(polish):
+            carry = newton(carry)
+    z, _, used = carry
+    with jax.named_scope("face_residual"):
+        (rmax,) = keep((_face_system(z, rows, d, mm, tiny, gradient_only=True)[4],))
+    return z, used, rmax
+
+
 def refine_face(z0: Array, m: Array, d6: Array, iterations: int = FACE_ITERATIONS):
-    """Least squares on all six pairwise distances of a four-vertex face:
-    ``iterations`` Levenberg-Marquardt steps, then :data:`NEWTON_POLISH` exact
-    Newton steps on the gradient (full Hessian), each kept only if it helps.
+    """Least squares on all six pairwise distances of a four-vertex face, minimizing
+    ``0.5 sum (|z_i m_i - z_j m_j| - d_ij)^2`` from ``z0``.
+
+    ``iterations`` descent steps, each of which tries an exact Newton step, a
+    Levenberg-Marquardt step (Gauss-Newton damped by ``mu diag(J^T J)``, ``mu``
+    adapted from 0) and half of it, and keeps the one of the lowest cost if it
+    lowers the cost; then :data:`NEWTON_POLISH` exact Newton steps, each kept
+    only if it lowers the gradient's norm, so that the result is the stationary
+    point :func:`face_gradient` describes (where the cost no longer resolves
+    progress). Every step solves its 4x4 system in closed form (written on
+    scalars, like :mod:`jaxservo.p3p`) and is taken only where that matrix is
+    positive definite. Up to 8 descent steps are unrolled, more run in a
+    ``fori_loop``.
 
     Args: ``z0`` (4,) start [m], ``m`` (4, 3) rays, ``d6`` (6,) distances of
-    :data:`jaxservo.geometry.FACE_PAIRS`. Returns ``(z (4,), iterations_used ())``
-    (accepted Levenberg-Marquardt steps that moved the depths).
+    :data:`jaxservo.geometry.FACE_PAIRS`. Returns ``(z (4,), iterations_used ())``:
+    the accepted steps (descent and Newton) that moved the depths by more than a
+    few ulps.
     """
     check_shape("refine_face", "z0", z0, (4,))
     check_shape("refine_face", "m", m, (4, 3))
     check_shape("refine_face", "d6", d6, (6,))
-    pairs = np.asarray(FACE_PAIRS)
-
-    def cost(z):
-        r = distance_residual(z, m, d6, FACE_PAIRS)
-        return 0.5 * jnp.sum(r * r)
-
-    def jac(z):
-        diff = _pair_diffs(z, m, FACE_PAIRS)
-        u = diff / jnp.maximum(safe_norm(diff, axis=-1, keepdims=True), jnp.finfo(z.dtype).tiny)
-        J = jnp.zeros((6, 4), z.dtype)
-        rows = jnp.arange(6)
-        J = J.at[rows, pairs[:, 0]].set(jnp.sum(u * m[pairs[:, 0]], axis=-1))
-        J = J.at[rows, pairs[:, 1]].add(-jnp.sum(u * m[pairs[:, 1]], axis=-1))
-        return J
-
-    eps = jnp.finfo(z0.dtype).eps
-
-    def body(_, carry):
-        z, mu, used = carry
-        r = distance_residual(z, m, d6, FACE_PAIRS)
-        J = jac(z)
-        H = J.T @ J
-        g = J.T @ r
-        c = 0.5 * jnp.sum(r * r)
-        H_damped = H + mu * jnp.diag(jnp.diag(H)) + eps * jnp.trace(H) * jnp.eye(4, dtype=z.dtype)
-        dz, ok = solve_small(H_damped, -g)
-        z_new = z + dz
-        c_new = cost(z_new)
-        better = ok & jnp.isfinite(c_new) & (c_new < c)
-        moved = better & (jnp.max(jnp.abs(dz)) > 4 * eps * jnp.max(jnp.abs(z)))
-        return (
-            jnp.where(better, z_new, z),
-            jnp.where(better, mu * 0.3, mu * 10.0),
-            used + moved.astype(jnp.int32),
-        )
-
-    init = (z0, jnp.asarray(1e-3, z0.dtype), jnp.zeros((), jnp.int32))
-    z, _, used = jax.lax.fori_loop(0, iterations, body, init)
-    # Gauss-Newton converges only linearly when rounded pixels leave a residual:
-    # finish with exact Newton steps on the gradient (full Hessian), so that the
-    # result is the stationary point the implicit-function derivative assumes.
-    theta = (m, d6)
-    for _ in range(NEWTON_POLISH):
-        g = face_gradient(z, theta)
-        H = jax.jacfwd(face_gradient)(z, theta)
-        dz, ok = solve_small(H, -g)
-        z_new = z + dz
-        g_new = face_gradient(z_new, theta)
-        take = ok & jnp.all(jnp.isfinite(z_new)) & (jnp.sum(g_new * g_new) < jnp.sum(g * g))
-        z = jnp.where(take, z_new, z)
-    return z, used
+    dtype = jnp.result_type(z0, m, d6)
+    z0, m, d6 = (jnp.asarray(x, dtype) for x in (z0, m, d6))
+    rows = [tuple(m[i, k] for k in range(3)) for i in range(4)]
+    z, used, _ = _refine_scalar(
+        tuple(z0[i] for i in range(4)), rows, [d6[k] for k in range(6)], iterations, NEWTON_POLISH
+    )
+    return jnp.stack(z), used
 
 
 def _reprojection_error(camera: Camera, p_c: Array, uv: Array) -> Array:
@@ -634,35 +823,98 @@ def _face_ok(face: Rectangle) -> Array:
     return jnp.isfinite(a) & jnp.isfinite(b) & (a > 0) & (b > 0)
 
 
-def _best_triplet_seed(camera, m4, uv4, face, triplet):
-    """Candidates of a face ``triplet`` completed to four vertices, and the one whose
-    predicted remaining vertex reprojects best. Exact roots are preferred; without
-    one (rounded pixels), the raw closed-form candidates are used."""
-    idx = np.asarray(triplet)
+#: A closed-form triplet candidate is an exact root (not the nearest real point of
+#: a complex pair) where ``|g_ij| <= _TRIPLET_ROOT_EPS eps d_ij (z_i + z_j + d_ij)``
+#: for its three equations (17)-(19). Measured on the 2 cm square at 0.2-0.7 m with
+#: rounded pixels: roots stay below 84 eps (float64; float32: 99.9 % below 62 eps),
+#: other candidates above 1e9 eps in float64 (float32: 99 % above 648 eps).
+_TRIPLET_ROOT_EPS = 256.0
+
+
+def _is_triplet_root(zs, m3, d3):
+    """() bool: depths ``zs`` (3 scalars) solve (17)-(19) for rays ``m3`` and distances
+    ``d3`` up to :data:`_TRIPLET_ROOT_EPS` (the closed form's rounding, unpolished)."""
+    eps = jnp.finfo(jnp.result_type(zs[0])).eps
+    ok = jnp.ones((), bool)
+    for n, (i, j) in enumerate(_TRIPLET_PAIRS):
+        dv = [zs[i] * m3[i][c] - zs[j] * m3[j][c] for c in range(3)]
+        g = _dot3(dv, dv) - d3[n] * d3[n]
+        ok = ok & (jnp.abs(g) <= _TRIPLET_ROOT_EPS * eps * d3[n] * (jnp.abs(zs[i]) + jnp.abs(zs[j]) + d3[n]))
+    return ok
+
+
+def _best_triplet_seed(camera, rows, face, triplet, keep):
+    """The closed-form P3P candidates of a face ``triplet`` completed to four
+    vertices (the remaining vertex ``P_j + P_k - P_opposite``), and the one whose
+    remaining vertex reprojects best. Exact roots (:func:`_is_triplet_root`) are
+    preferred; without one (rounded pixels), the nearest real points are used.
+    Scalars: ``rows`` the 4 face rays (the remaining vertex's gives its pixel).
+    Returns ``(best 4-tuple, any usable, well posed, candidates (list of four
+    4-tuples))``."""
     missing = next(i for i in range(4) if i not in triplet)
-    m3, d3, _ = _sanitize_rays(m4[idx], face.distances(triplet), None)
-    z_all, good, _, _, starts = _triplet_candidates(m3, d3, "p3p", None, None)
-    seeds = jnp.where(good[:, None], z_all, starts)
-    p_missing, reproj = _missing_vertex(camera, m4, uv4, seeds, triplet)
-    usable = jnp.all(seeds > 0, axis=-1) & jnp.isfinite(reproj)
-    # Exact roots first, then the fourth-vertex reprojection.
-    score = jnp.where(usable, reproj + jnp.where(good, 0.0, 1e6), jnp.inf)
-    onehot = _argmin_onehot(score)
-    full = jnp.zeros((seeds.shape[0], 4), m4.dtype).at[:, idx].set(seeds).at[:, missing].set(p_missing[:, 2])
-    best = jnp.sum(jnp.where(onehot[:, None], full, 0.0), axis=0)
-    return best, jnp.any(usable), _triplet_well_posed(m3, d3), full
+    weights = _COMPLETION[0] if triplet == TRIPLET_123 else _COMPLETION[1]
+    m3 = [rows[i] for i in triplet]
+    d3 = face.distances(triplet).astype(jnp.result_type(rows[0][0]))
+    d3 = jnp.where(jnp.isfinite(d3) & (d3 > 0), d3, jnp.ones_like(d3))
+    ds = [d3[0], d3[1], d3[2]]
+    with jax.named_scope("face_seed_p3p"):
+        starts, start_ok = p3p_candidates_scalar(m3, ds)
+    x_m, y_m = rows[missing][0], rows[missing][1]  # the remaining vertex's ray (X, Y, 1)
+    fulls, scores, usable = [], [], []
+    with jax.named_scope("face_seed_select"):
+        for zs, ok0 in zip(starts, start_ok, strict=True):
+            good = ok0 & _is_triplet_root(zs, m3, ds)
+            p = [sum(w * z * m[c] for w, z, m in zip(weights, zs, m3, strict=True)) for c in range(3)]
+            front = p[2] > 0
+            inv_z = 1.0 / jnp.where(front, p[2], 1.0)
+            du = camera.fx * (p[0] * inv_z - x_m)  # the pixel error of its projection
+            dv = camera.fy * (p[1] * inv_z - y_m)
+            err2 = du * du + dv * dv
+            ok = front & (zs[0] > 0) & (zs[1] > 0) & (zs[2] > 0) & jnp.isfinite(err2)
+            # Exact roots first (a 1e6 px handicap otherwise), then the reprojection.
+            (score,) = keep((jnp.where(ok, err2 + jnp.where(good, 0.0, 1e12), jnp.inf),))
+            full = [None] * 4
+            for a, i in enumerate(triplet):
+                full[i] = zs[a]
+            full[missing] = p[2]
+            fulls.append(tuple(full))
+            scores.append(score)
+            usable.append(score < jnp.inf)
+        best, best_score = fulls[0], scores[0]
+        for full, score in zip(fulls[1:], scores[1:], strict=True):
+            take = score < best_score
+            best = tuple(jnp.where(take, a, b) for a, b in zip(full, best, strict=True))
+            best_score = jnp.where(take, score, best_score)
+        best = keep(best)
+    m3_arr = jnp.stack([jnp.stack([jnp.asarray(x, d3.dtype) for x in r]) for r in m3])
+    return best, usable[0] | usable[1] | usable[2] | usable[3], _triplet_well_posed(m3_arr, d3), fulls
 
 
-def _face_seed(camera, m4, uv4, face):
-    """Start of the face refinement: the paper's two-triplet estimate (vertices 1, 2
-    averaged over triplets (1, 2, 3) and (1, 2, 4)), each triplet disambiguated by
-    its remaining vertex. Returns (seed (4,), ok, well_posed, candidates (8, 4))."""
-    s123, ok123, wp123, c123 = _best_triplet_seed(camera, m4, uv4, face, TRIPLET_123)
-    s124, ok124, wp124, c124 = _best_triplet_seed(camera, m4, uv4, face, TRIPLET_124)
-    both = jnp.concatenate([0.5 * (s123[:2] + s124[:2]), s123[2:3], s124[3:4]])
-    seed = jnp.where(ok123 & ok124, both, jnp.where(ok123, s123, s124))
-    cand = jnp.concatenate([c123, c124], axis=0)
-    return seed, ok123 | ok124, wp123 | wp124, jnp.where(jnp.isfinite(cand), cand, 0.0)
+def _face_seed(camera, rows, face, d6):
+    """Start of the face refinement. Candidates: the paper's two-triplet estimate
+    (vertices 1, 2 averaged over triplets (1, 2, 3) and (1, 2, 4), each triplet
+    disambiguated by its remaining vertex) and each triplet's completed estimate
+    alone; the start is the one of the lowest six-distance cost (:func:`_face_cost`).
+    Returns (seed 4-tuple, its cost, ok, well_posed, candidates (8, 4), their
+    depths all positive (8,))."""
+    keep = _Keep(rows[0][0])
+    s123, ok123, wp123, c123 = _best_triplet_seed(camera, rows, face, TRIPLET_123, keep)
+    s124, ok124, wp124, c124 = _best_triplet_seed(camera, rows, face, TRIPLET_124, keep)
+    both = (0.5 * (s123[0] + s124[0]), 0.5 * (s123[1] + s124[1]), s123[2], s124[3])
+    with jax.named_scope("face_seed_cost"):
+        options = ((both, ok123 & ok124), (s123, ok123), (s124, ok124))
+        costs = keep(tuple(jnp.where(ok, _face_cost(z, rows, d6), jnp.inf) for z, ok in options))
+        best, best_cost = options[0][0], costs[0]
+        for (z, _), cost in zip(options[1:], costs[1:], strict=True):
+            take = cost < best_cost
+            best = tuple(jnp.where(take, a, b) for a, b in zip(z, best, strict=True))
+            best_cost = jnp.where(take, cost, best_cost)
+        kept = keep((*best, best_cost))
+        best, best_cost = kept[:4], kept[4]
+    cands = c123 + c124
+    cand = jnp.stack([x for c in cands for x in c]).reshape(8, 4)
+    positive = jnp.stack([(c[0] > 0) & (c[1] > 0) & (c[2] > 0) & (c[3] > 0) for c in cands])
+    return best, best_cost, ok123 | ok124, wp123 | wp124, jnp.where(jnp.isfinite(cand), cand, 0.0), positive
 
 
 def depth_from_face(
@@ -688,12 +940,15 @@ def depth_from_face(
       face: the rectangle (sides ``a = d12``, ``b = d13``), sides of shape ().
       method: ``"refine"`` (default): P3P candidates of triplets (1, 2, 3) and
         (1, 2, 4), each disambiguated by the reprojection of the face's
-        remaining vertex (``P_4 = P_2 + P_3 - P_1``), combined as in the paper,
-        then refined by Levenberg-Marquardt over all six pairwise distances; it
-        still answers when rounded pixels leave a triplet without an exact
-        root. ``"paper"``: the paper's two-triplet procedure alone
-        (:func:`two_triplet_depths`).
-      iterations: refinement iterations.
+        remaining vertex (``P_4 = P_2 + P_3 - P_1``); of their combination as
+        in the paper and each triplet's estimate alone, the one of the lowest
+        six-distance cost starts the least squares over all six pairwise
+        distances (:func:`refine_face`); it still answers when rounded pixels
+        leave a triplet without an exact root. ``"paper"``: the paper's
+        two-triplet procedure alone (:func:`two_triplet_depths`).
+      iterations: descent steps of the refinement (:func:`refine_face`), before
+        its :data:`NEWTON_POLISH` Newton steps. Up to 8 are unrolled, more run
+        in a loop.
       max_residual: for ``"refine"``, the largest distance error, as a fraction
         of the shortest side, that still counts as valid.
       visible: optional (4,) bool; any False makes the result invalid.
@@ -704,7 +959,11 @@ def depth_from_face(
     Returns:
       :class:`DepthResult`; ``candidates`` (8, 4) are the candidates of
       triplets (1, 2, 3) then (1, 2, 4), completed with the predicted remaining
-      vertex. ``valid`` (either method) needs well-posed input: finite pixels
+      vertex: for ``"refine"`` the closed-form P3P candidates, not polished
+      (exact roots to about 1e-12 relative in float64); for ``"paper"``
+      Newton-polished. ``iterations`` counts, for ``"refine"``, the accepted
+      refinement steps (descent and Newton) that moved the depths by more than
+      a few ulps. ``valid`` (either method) needs well-posed input: finite pixels
       within :data:`MAX_OUTSIDE` image sizes of the image, intrinsics finite
       with ``fx, fy > 0``, positive finite sides, ``visible`` all True, and
       pixels that follow the model's labels: the quadrilateral 1 -> 2 -> 4 -> 3
@@ -726,14 +985,22 @@ def depth_from_face(
         return two_triplet_depths(camera, uv, face, visible=visible, label_tol_px=label_tol_px).result
     if method != "refine":
         raise ValueError(f"method must be 'refine' or 'paper', got {method!r}")
-    m4, uv, pixels_ok = _rays_from_pixels(camera, uv)
-    m4, d6, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
-    input_ok = input_ok & pixels_ok & _face_ok(face) & _convex_in_label_order(uv, label_tol_px)
+    with jax.named_scope("face_checks"):
+        m4, uv, pixels_ok = _rays_from_pixels(camera, uv)
+        m4, d6, input_ok = _sanitize_rays(m4, face.pair_distances(), visible)
+        input_ok = input_ok & pixels_ok & _face_ok(face) & _convex_in_label_order(uv, label_tol_px)
     m4_s, d6_s = jax.lax.stop_gradient(m4), jax.lax.stop_gradient(d6)
-    seed, seed_ok, well_posed, cand = _face_seed(camera, m4_s, jax.lax.stop_gradient(uv), face)
-    input_ok = input_ok & well_posed
-    z_ref, used_ref = refine_face(seed, m4_s, d6_s, iterations)
-    resid = jnp.max(jnp.abs(distance_residual(z_ref, m4_s, d6_s, FACE_PAIRS)))
+    # Rays of pixels are (X, Y, 1) (_rays_from_pixels, _sanitize_rays): the constant
+    # third entry is left to the compiler.
+    keep = _Keep(m4_s[0, 0])
+    rows = [(*keep((m4_s[i, 0], m4_s[i, 1])), 1.0) for i in range(4)]
+    ds = [d6_s[k] for k in range(6)]
+    seed, seed_cost, seed_ok, well_posed, cand, cand_positive = _face_seed(
+        jax.tree_util.tree_map(jax.lax.stop_gradient, camera), rows, face, ds
+    )
+    input_ok = keep.flag(input_ok & well_posed)
+    zs, used_ref, resid = _refine_scalar(seed, rows, ds, iterations, NEWTON_POLISH, seed_cost)
+    z_ref = jnp.stack(zs)
     valid = (
         input_ok
         & seed_ok
@@ -741,17 +1008,18 @@ def depth_from_face(
         & jnp.all(jnp.isfinite(z_ref))
         & (resid <= max_residual * jnp.min(d6_s))
     )
-    z = implicit_root(face_gradient, z_ref, (m4, d6), valid.astype(m4.dtype))
-    z = jnp.where(jnp.isfinite(z), z, 0.0)
-    return DepthResult(
-        z=z,
-        p_c=z[:, None] * m4,
-        valid=valid,
-        residual=jnp.where(jnp.isfinite(resid), resid, jnp.inf),
-        iterations=used_ref,
-        candidates=cand,
-        candidate_valid=jnp.all(cand > 0, axis=-1) & input_ok,
-    )
+    with jax.named_scope("face_outputs"):
+        z = implicit_root(face_gradient, z_ref, (m4, d6), valid.astype(m4.dtype))
+        z = jnp.where(jnp.isfinite(z), z, 0.0)
+        return DepthResult(
+            z=z,
+            p_c=z[:, None] * m4,
+            valid=valid,
+            residual=jnp.where(jnp.isfinite(resid), resid, jnp.inf),
+            iterations=used_ref,
+            candidates=cand,
+            candidate_valid=cand_positive & input_ok,
+        )
 
 
 #: Weights of a triplet's three points that give the face's remaining vertex

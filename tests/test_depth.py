@@ -312,10 +312,13 @@ def test_face_gradients(rounded, seed):
 
 
 def test_face_refinement_is_stationary():
-    """With rounded pixels the least-squares face problem keeps a residual and
-    Gauss-Newton converges slowly in narrow valleys; the implicit derivative is
-    exact only at a stationary point. Measure how often the default refinement
-    gets there."""
+    """With rounded pixels the least-squares face problem keeps a residual, and in
+    the narrow valleys of nearly fronto-parallel views a fixed budget of steps
+    does not always reach its minimum; the implicit derivative is exact only at a
+    stationary point. Measure how often the default refinement (2 descent steps,
+    3 Newton steps) gets there: 591 of these 600 faces (98.5 %; 97.8 % of the
+    20,000 faces of experiments/bench_face.py, against 99.3 % for the 20
+    Levenberg-Marquardt steps it replaced)."""
     from jaxservo.depth import face_gradient
 
     cam = js.flea3()
@@ -326,6 +329,87 @@ def test_face_refinement_is_stationary():
     g = jax.vmap(lambda z, mm: face_gradient(z, (mm, js.square().pair_distances())))(r.z, m)
     stationary = np.abs(np.asarray(g)).max(axis=1) < 1e-12
     assert stationary.mean() > 0.97
+
+
+# The face refinement against an independent minimizer of the same cost.
+FACE_ORACLE_RTOL64 = 1e-9  # float64: the same stationary point (measured: median 2e-16, max 4e-14)
+FACE_ORACLE_RTOL32 = 1e-5  # float32 against the float64 oracle (measured: max 1.3e-6)
+FACE_ORACLE_ITERATIONS = 12  # descent steps: enough for each of these problems to converge
+FACE_ORACLE_OTHER_MINIMUM = 0.02  # at most this share may settle in another, no worse, minimum
+
+
+def _six_distance_oracle(z0, m, d):
+    """scipy.optimize.least_squares (Levenberg-Marquardt) on the six distance
+    residuals ``|z_i m_i - z_j m_j| - d_ij`` from ``z0``, then Newton steps in NumPy
+    on its gradient (its tolerances stop a few 1e-12 short of stationary)."""
+    from scipy.optimize import least_squares
+
+    from jaxservo.geometry import FACE_PAIRS
+
+    I, J = (np.array(ix) for ix in zip(*FACE_PAIRS, strict=True))
+
+    def residuals(z):
+        return np.linalg.norm(z[I, None] * m[I] - z[J, None] * m[J], axis=1) - d
+
+    def jacobian(z):
+        u = z[I, None] * m[I] - z[J, None] * m[J]
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        jac = np.zeros((6, 4))
+        jac[np.arange(6), I] = np.sum(u * m[I], axis=1)
+        jac[np.arange(6), J] = -np.sum(u * m[J], axis=1)
+        return jac
+
+    def gradient_and_hessian(z):
+        jac, r = jacobian(z), residuals(z)
+        hess = jac.T @ jac
+        for k, (i, j) in enumerate(FACE_PAIRS):  # + r_k times the Hessian of |D_k|
+            diff = z[i] * m[i] - z[j] * m[j]
+            n = np.linalg.norm(diff)
+            u = diff / n
+            A = np.stack([m[i], -m[j]], axis=1)
+            hess[np.ix_([i, j], [i, j])] += r[k] / n * A.T @ (np.eye(3) - np.outer(u, u)) @ A
+        return jac.T @ r, hess
+
+    z = least_squares(residuals, z0, jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    for _ in range(3):
+        g, hess = gradient_and_hessian(z)
+        z_new = z - np.linalg.solve(hess, g)
+        if np.abs(gradient_and_hessian(z_new)[0]).max() < np.abs(g).max():
+            z = z_new
+    return z, 0.5 * np.sum(residuals(z) ** 2), np.abs(gradient_and_hessian(z)[0]).max()
+
+
+def test_face_refinement_matches_least_squares_oracle():
+    """refine_face and an independent minimizer (scipy's Levenberg-Marquardt, then
+    NumPy Newton steps) of the same six-distance cost, from the same start (the
+    paper's two-triplet estimate), on rounded pixels: the same depths, in float64
+    and float32. Where a face has two local minima (the two-fold ambiguity of a
+    nearly fronto-parallel square) the two may settle in different ones; then
+    refine_face's must be stationary and no worse."""
+    P = random_squares(seed=51, n=260)[:200]
+    uv = jnp.asarray(np.round(project(P)))
+    cam = js.flea3()
+    m = np.asarray(jax.vmap(lambda u: js.ray(cam, u))(uv))
+    d = np.asarray(js.square().pair_distances())
+    z0 = np.asarray(face_solver(jnp.float64, "paper")(uv, jnp.full(len(P), 0.02)).z)
+    oracle = [_six_distance_oracle(z0[k], m[k], d) for k in range(len(P))]
+    z_ref = np.stack([o[0] for o in oracle])
+    cost_ref = np.array([o[1] for o in oracle])
+    assert max(o[2] for o in oracle) < 1e-12  # the oracle is at a stationary point
+
+    def refine(dtype):
+        f = jax.vmap(lambda z, mm: js.refine_face(z, mm, jnp.asarray(d, dtype), FACE_ORACLE_ITERATIONS)[0])
+        return np.asarray(jax.jit(f)(jnp.asarray(z0, dtype), jnp.asarray(m, dtype)), np.float64)
+
+    z = refine(jnp.float64)
+    same = np.abs(z / z_ref - 1).max(axis=1) < FACE_ORACLE_RTOL64
+    other = [_six_distance_oracle(z[k], m[k], d) for k in np.flatnonzero(~same)]  # Newton from there
+    for k, (z_k, cost_k, _) in zip(np.flatnonzero(~same), other, strict=True):
+        np.testing.assert_allclose(z_k, z[k], rtol=FACE_ORACLE_RTOL64)  # refine_face's is stationary
+        assert cost_k <= cost_ref[k] * (1 + 1e-9), k
+    assert (~same).mean() <= FACE_ORACLE_OTHER_MINIMUM
+    z32 = refine(jnp.float32)
+    assert np.abs(z32[same] / z_ref[same] - 1).max() < FACE_ORACLE_RTOL32
 
 
 # ---------------------------------------------------------------------------
