@@ -215,3 +215,28 @@ def jax_cache(mode: str):
             jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
             compilation_cache.reset_cache()
             shutil.rmtree(cache_dir, ignore_errors=True)
+
+
+def time_call(f: Callable, *args, min_seconds: float = 1.0) -> float:
+    """Mean seconds per call of ``f(*args)`` (blocking on its result), over as many
+    calls as fill ``min_seconds``."""
+    import jax
+
+    reps, t = 0, 0.0
+    while t < min_seconds:
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        t += time.perf_counter() - t0
+        reps += 1
+    return t / reps
+
+
+def error_quantiles(err, quantiles=("median", "p99", "worst")) -> dict[str, float | None]:
+    """Median, 99th percentile and largest of the finite entries of ``err`` (None
+    where there are none)."""
+    import numpy as np
+
+    fin = np.asarray(err, np.float64)
+    fin = fin[np.isfinite(fin)]
+    stat = {"median": np.median, "p99": lambda x: np.quantile(x, 0.99), "worst": np.max}
+    return {q: (float(stat[q](fin)) if len(fin) else None) for q in quantiles}

@@ -69,7 +69,7 @@ import cv2  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench_env import compile_times, environment, jax_cache  # noqa: E402
+from _bench_env import compile_times, environment, error_quantiles, jax_cache, time_call  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -88,16 +88,6 @@ def problems(n: int, seed: int = 0):
     P = np.asarray(P)[np.asarray(ok)][:n, :3]
     uv = np.asarray(js.project(cam, jnp.asarray(P)))
     return P, uv
-
-
-def time_call(f, *args, min_seconds=1.0):
-    reps, t = 0, 0.0
-    while t < min_seconds:
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        t += time.perf_counter() - t0
-        reps += 1
-    return t / reps
 
 
 def bench_jax(P, uv, sizes, dtype):
@@ -204,11 +194,9 @@ def bench_poselib(P, uv, n):
 
 
 def _acc(err):
-    fin = err[np.isfinite(err)]
     return {
         "problems": int(len(err)),
-        "median": float(np.median(fin)) if len(fin) else None,
-        "worst": float(fin.max()) if len(fin) else None,
+        **error_quantiles(err, ("median", "worst")),
         "failures": int((~np.isfinite(err)).sum()),
     }
 

@@ -58,7 +58,7 @@ import cv2  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench_env import compile_times, environment, jax_cache  # noqa: E402
+from _bench_env import compile_times, environment, error_quantiles, jax_cache, time_call  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -86,28 +86,11 @@ def problems(n: int, seed: int = 0):
     return P, uv
 
 
-def time_call(f, *args, min_seconds=1.0):
-    reps, t = 0, 0.0
-    while t < min_seconds:
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        t += time.perf_counter() - t0
-        reps += 1
-    return t / reps
-
-
 def accuracy(z, valid, P) -> dict:
     """Relative depth errors of every vertex of the valid faces."""
     z, valid = np.asarray(z, np.float64), np.asarray(valid, bool)
     err = np.abs(z / P[..., 2] - 1)[valid].ravel()
-    fin = err[np.isfinite(err)]
-    return {
-        "problems": int(len(valid)),
-        "valid": int(valid.sum()),
-        "median": float(np.median(fin)) if len(fin) else None,
-        "p99": float(np.quantile(fin, 0.99)) if len(fin) else None,
-        "worst": float(fin.max()) if len(fin) else None,
-    }
+    return {"problems": int(len(valid)), "valid": int(valid.sum()), **error_quantiles(err)}
 
 
 def bench_jax(P, uv, sizes, method, dtype):

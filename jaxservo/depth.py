@@ -351,7 +351,8 @@ def _triplet_well_posed(m: Array, d: Array) -> Array:
 
 
 def _triplet_candidates_scalar(m, d, method, z0, iterations):
-    """Polished candidates as lists over slots of scalars (see :func:`_triplet_candidates`)."""
+    """Newton-polished candidates of a triplet, as lists over the K slots of scalars:
+    ``z`` (3-tuples), ``good`` (converged, positive), ``res`` [m], ``used``, ``starts``."""
     rows = [tuple(m[i, k] for k in range(3)) for i in range(3)]
     ds = [d[0], d[1], d[2]]
     if method == "p3p":
@@ -372,14 +373,6 @@ def _triplet_candidates_scalar(m, d, method, z0, iterations):
     K = len(starts)
     zs = [(Z[k, 0], Z[k, 1], Z[k, 2]) for k in range(K)]
     return zs, [G[k] for k in range(K)], [R[k] for k in range(K)], [U[k] for k in range(K)], starts
-
-
-def _triplet_candidates(m, d, method, z0, iterations):
-    """Newton-polished candidates of a triplet, stacked: ``z`` (K, 3), ``good``
-    (K,) (converged, positive), ``res`` (K,) [m], ``used`` (K,), ``starts`` (K, 3)."""
-    zs, good, res, used, starts = _triplet_candidates_scalar(m, d, method, z0, iterations)
-    stack3 = lambda lst: jnp.stack([jnp.stack(z) for z in lst])  # noqa: E731
-    return stack3(zs), jnp.stack(good), jnp.stack(res), jnp.stack(used), stack3(starts)
 
 
 def _argmin_onehot(score: Array) -> Array:
@@ -523,16 +516,6 @@ def depth_from_triplet(
 
 # --------------------------------------------------------------------------
 # Four vertices of a rectangular face.
-
-_OPPOSITE = {0: 3, 3: 0, 1: 2, 2: 1}
-
-
-def _complete_rectangle(p_c: Array, missing: int) -> Array:
-    """The missing vertex of a rectangle from the other three (label order 1-4):
-    ``P_l = P_j + P_k - P_opposite(l)``."""
-    opp = _OPPOSITE[missing]
-    j, k = (i for i in range(4) if i not in (missing, opp))
-    return p_c[j] + p_c[k] - p_c[opp]
 
 
 def face_gradient(z: Array, theta) -> Array:
@@ -794,21 +777,6 @@ def _reprojection_error(camera: Camera, p_c: Array, uv: Array) -> Array:
     """(K,) pixel distance between ``project(p_c)`` (K, 3) and ``uv`` (2,); inf behind the camera."""
     err = safe_norm(project(camera, p_c) - uv[None, :], axis=-1)
     return jnp.where((p_c[..., 2] > 0) & jnp.isfinite(err), err, jnp.inf)
-
-
-def _missing_vertex(camera, m4, uv4, z3s, triplet):
-    """For candidate depths ``z3s`` (K, 3) of a face ``triplet``, the predicted
-    remaining vertex (K, 3) and its reprojection error against ``uv4`` [px]."""
-    idx = np.asarray(triplet)
-    missing = next(i for i in range(4) if i not in triplet)
-    m3 = m4[idx]
-
-    def predicted(z3):
-        p4 = jnp.zeros((4, 3), m4.dtype).at[idx].set(z3[:, None] * m3)
-        return _complete_rectangle(p4, missing)
-
-    p_missing = jax.vmap(predicted)(jax.lax.stop_gradient(z3s))
-    return p_missing, _reprojection_error(camera, p_missing, jax.lax.stop_gradient(uv4[missing]))
 
 
 def _check_face_args(where, uv, face, visible):
