@@ -399,25 +399,7 @@ def read_depth(doc: Doc) -> Table:
         cold, warm = _row_compile(doc, p)
         what, batch, rate = doc.string(*p, "dtype"), doc.integer(*p, "batch"), doc.number(*p, "solves_per_s")
         rows.append(Row(what, batch, rate, cells, cold, warm))
-    acc = doc.obj("accuracy", required=False) or {}
-    parts = []
-    for k in acc:
-        a = ("accuracy", k)
-        doc.obj(*a)
-        bits = []
-        for q in ("median", "worst"):
-            v = doc.number(*a, q, required=False)
-            if v is not None:
-                bits.append(f"{q} {fmt_err(v)}")
-        fails = doc.integer(*a, "failures", required=False)
-        if fails is not None:
-            n = doc.integer(*a, "problems", required=False)
-            bits.append(f"{fails} failures" + (f" of {n}" if n is not None else ""))
-        parts.append(f"{k}: " + ", ".join(bits))
-    if parts:
-        notes.append(
-            "Accuracy (relative depth error of the candidate nearest the truth): " + "; ".join(parts) + "."
-        )
+    notes += _accuracy_note(doc, "relative depth error of the candidate nearest the truth")
     notes.append(
         "Peers are called once per problem from Python; + depths: with the conversion of their poses to depths."
     )
@@ -505,11 +487,13 @@ def read_generic(doc: Doc) -> Table:
         )
         rows.append(Row(label or what, doc.integer(*p, "batch"), doc.number(*p, "rate"), cells, cold, warm))
     labels = [info[k][0] for k in peers]
-    notes = _generic_accuracy_note(doc) + _top_compile_note(doc)
+    notes = _accuracy_note(doc) + _top_compile_note(doc)
     return Table(what, doc.file, unit, labels, rows, notes, machine_line(doc))
 
 
-def _generic_accuracy_note(doc: Doc) -> list[str]:
+def _accuracy_note(doc: Doc, default_what: str = "relative depth error") -> list[str]:
+    """The note on the optional ``accuracy`` object: per entry, whichever of median,
+    p99, worst, valid and failures it has (of ``problems``)."""
     acc = doc.obj("accuracy", required=False) or {}
     parts = []
     for k in acc:
@@ -520,14 +504,15 @@ def _generic_accuracy_note(doc: Doc) -> list[str]:
             v = doc.number(*a, q, required=False)
             if v is not None:
                 bits.append(f"{q} {fmt_err(v)}")
-        valid = doc.integer(*a, "valid", required=False)
-        if valid is not None:
-            n = doc.integer(*a, "problems", required=False)
-            bits.append(f"{valid} valid" + (f" of {n}" if n is not None else ""))
+        for count in ("valid", "failures"):
+            c = doc.integer(*a, count, required=False)
+            if c is not None:
+                n = doc.integer(*a, "problems", required=False)
+                bits.append(f"{c} {count}" + (f" of {n}" if n is not None else ""))
         parts.append(f"{k}: " + ", ".join(bits))
     if not parts:
         return []
-    what = doc.string("accuracy_what", required=False) or "relative depth error"
+    what = doc.string("accuracy_what", required=False) or default_what
     return [f"Accuracy ({what}): " + "; ".join(parts) + "."]
 
 
