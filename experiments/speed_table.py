@@ -3,7 +3,8 @@
   python experiments/speed_table.py [FILE.json ...] [--readme README.md]
 
 Reads the benchmark results given (default: docs/bench/bench_depth.json,
-bench_servo.json, bench_rollout.json, bench_face.json, the committed results;
+bench_face.json, bench_servo.json, bench_rollout.json, bench_compile.json, the
+committed results, in that order;
 a missing file is skipped with a note on stderr) and prints one Markdown block:
 per benchmark a table (what, batch, jaxservo's rate, each peer's rate and
 jaxservo's ratio to it, with "ahead" where the ratio is > 1 and "not yet"
@@ -58,6 +59,13 @@ bench_rollout (experiments/bench_rollout.py)::
             c_bare_env_steps_per_s: number, ratio_vs_c_bare: number,
             ratio_vs_c_python_loop: number, compile?}]
 
+bench_compile (experiments/bench_compile.py)::
+
+    what?: str, environment?,
+    cases: [{case: str, what?: str, cold: TIMES, warm: TIMES}]
+      TIMES = {total_s: number, trace_s: number, lower_s: number, xla_s: number,
+               compiles?: int, cache_hits?: int, wall_s?: number}
+
 generic (bench_face.json, written by experiments/bench_face.py, and any other file)::
 
     what: str, unit: str, environment?, compile?,
@@ -89,9 +97,10 @@ from pathlib import Path
 
 DEFAULT_FILES = (
     "docs/bench/bench_depth.json",
+    "docs/bench/bench_face.json",
     "docs/bench/bench_servo.json",
     "docs/bench/bench_rollout.json",
-    "docs/bench/bench_face.json",
+    "docs/bench/bench_compile.json",
 )
 START = "<!-- speed-table:start -->"
 END = "<!-- speed-table:end -->"
@@ -229,6 +238,17 @@ class Table:
     machine: str = ""
 
 
+@dataclass
+class CompileTable:
+    """Compile times (bench_compile): per case, cold and warm :data:`TIMES` dicts."""
+
+    title: str
+    file: str
+    rows: list[tuple[str, dict, dict]]
+    notes: list[str] = field(default_factory=list)
+    machine: str = ""
+
+
 # --------------------------------------------------------------------------- format
 
 
@@ -283,6 +303,31 @@ def render_table(t: Table) -> str:
     for r in t.rows:
         cells = [_esc(r.what), str(r.batch), fmt_rate(r.rate), *[_cell(r.cells.get(p)) for p in t.peers]]
         lines.append("| " + " | ".join(cells + [_compile(r)]) + " |")
+    lines.append("")
+    for n in t.notes:
+        lines.append(_esc(n) + "  ")
+    if t.machine:
+        lines.append(_esc(t.machine))
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _times(t: dict) -> str:
+    parts = f"{fmt_s(t['total_s'])} (trace {fmt_s(t['trace_s'])}, lower {fmt_s(t['lower_s'])}, XLA {fmt_s(t['xla_s'])})"
+    counts = [
+        f"{t[k]} {label}"
+        for k, label in (("compiles", "compiles"), ("cache_hits", "cache hits"))
+        if t.get(k) is not None
+    ]
+    return parts + (f"; {', '.join(counts)}" if counts else "")
+
+
+def render_compile_table(t: CompileTable) -> str:
+    lines = [f"#### {_esc(t.title)} (`{_esc(t.file)}`)", ""]
+    lines.append("| what | cold (empty cache), s | warm (cache hit), s | process wall cold / warm (s) |")
+    lines.append("|---|--:|--:|--:|")
+    for what, cold, warm in t.rows:
+        wall = " / ".join("-" if x.get("wall_s") is None else fmt_s(x["wall_s"]) for x in (cold, warm))
+        lines.append(f"| {_esc(what)} | {_esc(_times(cold))} | {_esc(_times(warm))} | {wall} |")
     lines.append("")
     for n in t.notes:
         lines.append(_esc(n) + "  ")
@@ -516,10 +561,37 @@ def _accuracy_note(doc: Doc, default_what: str = "relative depth error") -> list
     return [f"Accuracy ({what}): " + "; ".join(parts) + "."]
 
 
-READERS = {"bench_depth": read_depth, "bench_servo": read_servo, "bench_rollout": read_rollout}
+def read_compile(doc: Doc) -> CompileTable:
+    rows = []
+    for p in doc.rows("cases"):
+        what = doc.string(*p, "what", required=False) or doc.string(*p, "case")
+        times = []
+        for k in ("cold", "warm"):
+            doc.obj(*p, k)
+            t = {q: doc.number(*p, k, q) for q in ("total_s", "trace_s", "lower_s", "xla_s")}
+            for q in ("compiles", "cache_hits"):
+                t[q] = doc.integer(*p, k, q, required=False)
+            t["wall_s"] = doc.number(*p, k, "wall_s", required=False)
+            times.append(t)
+        rows.append((what, *times))
+    notes = [
+        "Cold: a new process on an empty persistent compilation cache; warm: a new process on the cache "
+        "the cold one filled. Seconds summed over every program compiled; the wall time includes imports "
+        "and running the case."
+    ]
+    title = doc.string("what", required=False) or "Compile times"
+    return CompileTable(title, doc.file, rows, notes, machine_line(doc))
 
 
-def load(path: str) -> Table:
+READERS = {
+    "bench_compile": read_compile,
+    "bench_depth": read_depth,
+    "bench_servo": read_servo,
+    "bench_rollout": read_rollout,
+}
+
+
+def load(path: str) -> Table | CompileTable:
     """The table of one benchmark JSON file (:class:`InputError` if it cannot be read)."""
     try:
         raw = Path(path).read_bytes()
@@ -548,7 +620,9 @@ def render(tables: list[Table]) -> str:
         "Ratios are jaxservo's rate over the peer's, measured on the same machine in the same run: "
         '"ahead" where jaxservo is faster, "not yet" where it is not.\n'
     )
-    return head + "".join("\n" + render_table(t) for t in tables)
+    return head + "".join(
+        "\n" + (render_compile_table(t) if isinstance(t, CompileTable) else render_table(t)) for t in tables
+    )
 
 
 def replace_block(text: str, block: str, file: str = "README") -> str:

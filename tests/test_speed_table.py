@@ -148,7 +148,38 @@ def generic_doc() -> dict:
     }
 
 
+def compile_doc() -> dict:
+    def times(total, xla, hits):
+        return {
+            "total_s": total,
+            "trace_s": 6.25,
+            "lower_s": 0.5,
+            "xla_s": xla,
+            "compiles": 12,
+            "cache_hits": hits,
+            "wall_s": total + 10.0,
+        }
+
+    return {
+        "benchmark": "bench_compile",
+        "cases": [
+            {
+                "case": "run",
+                "what": "jaxservo run",
+                "cold": times(24.125, 17.375, 0),
+                "warm": times(7.0, 0.25, 12),
+            },
+            {
+                "case": "tune_grad",
+                "cold": times(60.0, 53.25, 0),
+                "warm": {"total_s": 9.0, "trace_s": 8.0, "lower_s": 0.5, "xla_s": 0.5},
+            },
+        ],
+    }
+
+
 DOCS = {
+    "bench_compile": compile_doc,
     "bench_depth": depth_doc,
     "bench_servo": servo_doc,
     "bench_rollout": rollout_doc,
@@ -200,6 +231,9 @@ REQUIRED = {
         )
     ]
     + [("rows", 1, "mjx", "compile", "cold_s"), ("rows", 1, "mjx", "compile", "warm_s")],
+    "bench_compile": [("cases",), ("cases", 1, "case")]
+    + [("cases", 0, k, q) for k in ("cold", "warm") for q in ("total_s", "trace_s", "lower_s", "xla_s")]
+    + [("cases", 1, "cold"), ("cases", 1, "warm")],
     "bench_face": [
         ("what",),
         ("unit",),
@@ -288,6 +322,14 @@ def test_servo_rollout_and_generic_tables(tmp_path):
     assert "| float64 | 1000 | 800,000 | 40,000/s: 20.0x, ahead | - / - |" in out
     assert "| Face depth solves | 1 | 9,000 | 40,000/s: 0.23x, not yet | 3.00 / 0.50 |" in out
     assert "Machine: not recorded (no environment block)." in out  # rollout, generic
+    assert (
+        "| jaxservo run | 24.12 (trace 6.25, lower 0.50, XLA 17.38); 12 compiles, 0 cache hits "
+        "| 7.00 (trace 6.25, lower 0.50, XLA 0.25); 12 compiles, 12 cache hits | 34.12 / 17.00 |"
+    ) in out
+    assert (
+        "| tune_grad | 60.00 (trace 6.25, lower 0.50, XLA 53.25); 12 compiles, 0 cache hits | 9.00 (trace 8.00, lower 0.50, XLA 0.50) | 70.00 / - |"
+        in out
+    )
 
 
 def test_every_number_in_a_table_row_is_from_the_json(tmp_path):
