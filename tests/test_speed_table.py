@@ -488,7 +488,7 @@ def _exact_problem(skew=0.0):
 
 @pytest.mark.parametrize("skew", [0.0, 0.5])
 def test_poselib_p3p_recovers_the_true_depths(skew):
-    pytest.importorskip("poselib")
+    # poselib is in the test extra: this oracle runs in CI, it is not skipped.
     from jaxservo.baselines import opencv_p3p, poselib_p3p
 
     p_o, uv, K, z = _exact_problem(skew)
