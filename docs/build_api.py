@@ -17,6 +17,7 @@ import jaxservo
 #: Module order and headings of the reference.
 SECTIONS = (
     ("jaxservo.camera", "Camera model (paper section II-A)"),
+    ("jaxservo.distortion", "Lens distortion (OpenCV's Brown-Conrady model)"),
     ("jaxservo.geometry", "Known object models"),
     ("jaxservo.transforms", "Rigid transforms"),
     ("jaxservo.sampling", "Random poses"),
@@ -35,7 +36,10 @@ SECTIONS = (
     ("jaxservo.tune", "Gain tuning"),
     ("jaxservo.tune_runner", "Running a tuning"),
     ("jaxservo.render", "Rendering"),
+    ("jaxservo.sensor", "The camera sensor (noise, blur, gamma, JPEG)"),
+    ("jaxservo.synthetic", "Synthetic images (the detector's oracle)"),
     ("jaxservo.detect", "Vertex detection"),
+    ("jaxservo.fiducial", "Fiducial targets (ArUco, AprilTag)"),
     ("jaxservo.vision", "Images in the loop (paper section IV-B)"),
     ("jaxservo.config", "Configuration"),
     ("jaxservo.runtime", "Process setup"),

@@ -1,12 +1,15 @@
 """jaxservo: differentiable image-based visual servoing in JAX.
 
 Depth of feature points from a known geometric model (the paper's equations
-(17)-(19)), a pinhole camera model, known object models, the IBVS law, a
+(17)-(19)), a pinhole camera model with optional Brown-Conrady lens distortion
+(OpenCV's, ``Distortion``), known object models, the IBVS law, a
 batched free-flying camera, the paper's eye-in-hand arm in MJX, and Monte Carlo
 studies over both (``StudyConfig``, ``run_study``), gain tuning by gradient
 descent through the rollout (``TuneConfig``, ``run_tune``), and rendered images
 with OpenCV vertex detection in the loop (``Renderer``, ``detect_square``,
-``run_vision_depth``, ``servo_from_images``). Every numerical
+``run_vision_depth``, ``servo_from_images``) through a sensor model
+(``SensorModel``, ``apply_sensor``), and fiducial targets (ArUco and AprilTag
+markers and boards: ``detect_markers``, ``detect_board``). Every numerical
 function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
@@ -34,6 +37,7 @@ from jaxservo.camera import (
     ray,
     rotation_mujoco_to_camera,
     twist_mujoco_to_camera,
+    undistort_pixels,
 )
 from jaxservo.config import ConfigError
 from jaxservo.depth import (
@@ -47,6 +51,19 @@ from jaxservo.depth import (
     two_triplet_depths,
 )
 from jaxservo.detect import Detection, DetectorConfig, detect_square
+from jaxservo.distortion import Distortion, distort, undistort
+from jaxservo.fiducial import (
+    BoardDetection,
+    FiducialConfig,
+    MarkerDetection,
+    board_points,
+    detect_board,
+    detect_markers,
+    grid_board,
+    marker_face,
+    marker_image,
+    marker_points,
+)
 from jaxservo.geometry import (
     FACE_PAIRS,
     TRIPLET_123,
@@ -84,6 +101,7 @@ from jaxservo.render import Renderer, RenderError, gl_backend
 from jaxservo.runtime import configure_jax
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
+from jaxservo.sensor import SensorModel, apply_sensor
 from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
 from jaxservo.sim_arm import rollout as rollout_arm
 from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, visp_episode
@@ -97,6 +115,7 @@ from jaxservo.stats import (
 )
 from jaxservo.study import PoseSampling, StudyConfig, episode_metrics
 from jaxservo.study_runner import StudyError, load_study, run_study
+from jaxservo.synthetic import square_image
 from jaxservo.transforms import Pose, se3_exp, so3_exp, so3_log, transform_points, world_to_camera
 from jaxservo.tune import LossConfig, TuneConfig, episode_loss, loss_and_grad
 from jaxservo.tune_runner import TuneError, load_tune, run_tune
@@ -111,6 +130,7 @@ __all__ = [
     "ArmHistory",
     "ArmRollout",
     "ArmSettings",
+    "BoardDetection",
     "Camera",
     "ConfigError",
     "Controller",
@@ -122,13 +142,16 @@ __all__ = [
     "DepthResult",
     "Detection",
     "DetectorConfig",
+    "Distortion",
     "Episode",
     "FACE_PAIRS",
+    "FiducialConfig",
     "Gain",
     "History",
     "INTERACTION_FORMS",
     "LEGACY_RULES",
     "LossConfig",
+    "MarkerDetection",
     "PIGains",
     "PIState",
     "Pose",
@@ -138,6 +161,7 @@ __all__ = [
     "Renderer",
     "Rollout",
     "RunConfig",
+    "SensorModel",
     "ServoSettings",
     "StudyConfig",
     "StudyError",
@@ -152,6 +176,8 @@ __all__ = [
     "VisionDepthConfig",
     "VisionServoConfig",
     "VisionSettings",
+    "apply_sensor",
+    "board_points",
     "build_scenario",
     "camera_jacobian",
     "camera_to_mujoco",
@@ -162,7 +188,10 @@ __all__ = [
     "depth_from_face",
     "depth_from_triplet",
     "depths_of",
+    "detect_board",
+    "detect_markers",
     "detect_square",
+    "distort",
     "episode_loss",
     "episode_metrics",
     "episodes_from",
@@ -172,6 +201,7 @@ __all__ = [
     "flea3",
     "format_condition_summary",
     "gl_backend",
+    "grid_board",
     "ibvs_controller",
     "in_view",
     "interaction_estimate",
@@ -185,6 +215,9 @@ __all__ = [
     "make_arm",
     "make_controller",
     "manipulability",
+    "marker_face",
+    "marker_image",
+    "marker_points",
     "mujoco_to_camera",
     "newton_triplet",
     "normalize",
@@ -214,11 +247,14 @@ __all__ = [
     "so3_log",
     "solve_ik",
     "square",
+    "square_image",
     "transform_points",
     "triplet_distances",
     "triplet_from_rays",
     "twist_mujoco_to_camera",
     "two_triplet_depths",
+    "undistort",
+    "undistort_pixels",
     "visp_episode",
     "wilson_interval",
     "world_to_camera",

@@ -1,4 +1,4 @@
-"""Pinhole camera model (paper section II-A).
+"""Pinhole camera model (paper section II-A), with optional lens distortion.
 
 Frame convention (used everywhere in jaxservo): the camera frame has z forward
 along the optical axis, x right and y down (OpenCV / ViSP). Pixel coordinates
@@ -8,6 +8,12 @@ pixel at (0, 0); the image covers [-0.5, width - 0.5] x [-0.5, height - 0.5].
 MuJoCo cameras look along their -z axis with +y up. A point or vector in a
 MuJoCo camera frame maps to this frame by ``R_cv_mj = diag(1, -1, -1)``, applied
 to points and to both halves of a twist (:func:`mujoco_to_camera`).
+
+A camera may carry a Brown-Conrady lens (:class:`jaxservo.Distortion`, OpenCV's
+model): :func:`project` distorts the normalized point before applying ``K``,
+and :func:`normalize`, :func:`ray` and :func:`undistort_pixels` undistort
+(docs/model.md section 1). Without one (``distortion=None``) every function is
+the pinhole's, the same program as before distortion existed.
 
 All functions broadcast over leading axes of their point arguments and are pure,
 so they ``jit`` and ``vmap``; the library never calls ``jit`` itself.
@@ -22,6 +28,7 @@ import jax.numpy as jnp
 
 from jaxservo._checks import check_positive_int, check_shape
 from jaxservo._linalg import where_needed
+from jaxservo.distortion import COEFFICIENTS, Distortion, distort, undistort
 
 Array = jax.Array
 
@@ -32,15 +39,19 @@ R_CV_MJ = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
 
 @dataclasses.dataclass(frozen=True)
 class Camera:
-    """Pinhole intrinsics, a frozen pytree.
+    """Pinhole intrinsics and an optional lens distortion, a frozen pytree.
 
     ``fx, fy, cx, cy`` (pixels) are traced leaves, so a batch of cameras can be
     ``vmap``-ed over and differentiated; ``width, height`` (pixels) are static.
-    No skew and no distortion (docs/model.md section 1).
+    No skew. ``distortion`` is a :class:`jaxservo.Distortion` (OpenCV's
+    Brown-Conrady model, traced leaves too, of the intrinsics' dtype: see
+    :meth:`astype`) or ``None``, the ideal pinhole (docs/model.md section 1).
+    Add one with ``dataclasses.replace(camera, distortion=...)``.
 
     ``width`` and ``height`` must be positive ints (``ValueError`` otherwise).
     The intrinsics are not checked here (they may be traced): the depth solvers
-    answer ``valid = False`` unless ``fx, fy > 0`` and all four are finite.
+    answer ``valid = False`` unless ``fx, fy > 0``, all four are finite, and so
+    are the distortion coefficients.
     """
 
     fx: Array | float
@@ -49,6 +60,7 @@ class Camera:
     cy: Array | float
     width: int = dataclasses.field(default=1280, metadata=dict(static=True))
     height: int = dataclasses.field(default=1024, metadata=dict(static=True))
+    distortion: Distortion | None = None
 
     def __post_init__(self):
         # Only the static fields: pytree transformations rebuild cameras through
@@ -63,16 +75,26 @@ class Camera:
         zero, one = jnp.zeros_like(fx), jnp.ones_like(fx)
         return jnp.stack([jnp.stack([fx, zero, cx]), jnp.stack([zero, fy, cy]), jnp.stack([zero, zero, one])])
 
+    @property
+    def dist_coeffs(self) -> Array:
+        """OpenCV's ``distCoeffs`` (8,): ``(k1, k2, p1, p2, k3, k4, k5, k6)``, zeros for a
+        pinhole; with :attr:`K` the arguments of ``cv2.projectPoints`` and the like."""
+        fx = jnp.asarray(self.fx)
+        if self.distortion is None:
+            return jnp.zeros((len(COEFFICIENTS),), fx.dtype)
+        return jnp.stack([jnp.asarray(getattr(self.distortion, n), fx.dtype) for n in COEFFICIENTS])
+
     def astype(self, dtype) -> Camera:
-        """The same camera with its intrinsics cast to ``dtype``."""
+        """The same camera with its intrinsics and distortion cast to ``dtype``."""
         cast = lambda t: jnp.asarray(t, dtype)  # noqa: E731
+        dist = None if self.distortion is None else self.distortion.astype(dtype)
         return dataclasses.replace(
-            self, fx=cast(self.fx), fy=cast(self.fy), cx=cast(self.cx), cy=cast(self.cy)
+            self, fx=cast(self.fx), fy=cast(self.fy), cx=cast(self.cx), cy=cast(self.cy), distortion=dist
         )
 
 
 jax.tree_util.register_dataclass(
-    Camera, data_fields=["fx", "fy", "cx", "cy"], meta_fields=["width", "height"]
+    Camera, data_fields=["fx", "fy", "cx", "cy", "distortion"], meta_fields=["width", "height"]
 )
 
 #: Pixel pitch of the FLEA3 FL3-U3-13E4C-C sensor (e2v EV76C560, 1/1.8"), metres.
@@ -99,37 +121,74 @@ def flea3(dtype=None) -> Camera:
 def project(camera: Camera, p_c: Array, *, z_min: float = 1e-9) -> Array:
     """Perspective projection, ``(..., 3)`` camera-frame points [m] -> ``(..., 2)`` px.
 
-    ``u = fx x / z + cx``, ``v = fy y / z + cy``. Depths below ``z_min`` are
-    clamped so the result stays finite; use :func:`in_view` to mask them.
+    Pinhole: ``u = fx x / z + cx``, ``v = fy y / z + cy``. With a distortion,
+    ``(x / z, y / z)`` is distorted first (:func:`jaxservo.distort`), as
+    ``cv2.projectPoints`` does. Depths below ``z_min`` are clamped so the result
+    stays finite; use :func:`in_view` to mask them.
     """
     check_shape("project", "p_c", p_c, (..., 3))
     z = p_c[..., 2]
     z_safe = jnp.where(z > z_min, z, z_min)
+    if camera.distortion is not None:
+        xy = jnp.stack([p_c[..., 0] / z_safe, p_c[..., 1] / z_safe], axis=-1)
+        return _pixels(camera, distort(camera.distortion, xy))
     u = camera.fx * p_c[..., 0] / z_safe + camera.cx
     v = camera.fy * p_c[..., 1] / z_safe + camera.cy
     return jnp.stack([u, v], axis=-1)
 
 
-def normalize(camera: Camera, uv: Array) -> Array:
-    """Pixels ``(..., 2)`` -> normalized image coordinates ``xy = (X, Y)``, ``(..., 2)``:
-    ``X = (u - cx) / fx``, ``Y = (v - cy) / fy`` (docs/model.md section 1)."""
-    check_shape("normalize", "uv", uv, (..., 2))
-    x = (uv[..., 0] - camera.cx) / camera.fx
-    y = (uv[..., 1] - camera.cy) / camera.fy
-    return jnp.stack([x, y], axis=-1)
-
-
-def denormalize(camera: Camera, xy: Array) -> Array:
-    """Normalized coordinates ``(..., 2)`` -> pixels ``(..., 2)``: ``u = fx X + cx``,
-    ``v = fy Y + cy``; the inverse of :func:`normalize`."""
-    check_shape("denormalize", "xy", xy, (..., 2))
+def _pixels(camera: Camera, xy: Array) -> Array:
+    """``K`` applied to (distorted) normalized coordinates (..., 2)."""
     u = camera.fx * xy[..., 0] + camera.cx
     v = camera.fy * xy[..., 1] + camera.cy
     return jnp.stack([u, v], axis=-1)
 
 
+def _pinhole_normalize(camera: Camera, uv: Array) -> Array:
+    """``K^-1`` applied to pixels (..., 2): the (distorted) normalized coordinates."""
+    x = (uv[..., 0] - camera.cx) / camera.fx
+    y = (uv[..., 1] - camera.cy) / camera.fy
+    return jnp.stack([x, y], axis=-1)
+
+
+def undistort_pixels(camera: Camera, uv: Array) -> tuple[Array, Array]:
+    """Pixels ``(..., 2)`` -> ``(xy (..., 2), converged (...) bool)``: undistorted
+    normalized image coordinates, ``K^-1`` then :func:`jaxservo.undistort` (Newton;
+    ``converged`` as there). A pinhole gives ``X = (u - cx) / fx``,
+    ``Y = (v - cy) / fy`` and ``converged`` all True."""
+    check_shape("undistort_pixels", "uv", uv, (..., 2))
+    xy_d = _pinhole_normalize(camera, uv)
+    if camera.distortion is None:
+        return xy_d, jnp.ones(xy_d.shape[:-1], bool)
+    return undistort(camera.distortion, xy_d)
+
+
+def normalize(camera: Camera, uv: Array) -> Array:
+    """Pixels ``(..., 2)`` -> undistorted normalized image coordinates ``xy = (X, Y)``,
+    ``(..., 2)``: ``X = (u - cx) / fx``, ``Y = (v - cy) / fy`` for a pinhole, then
+    undistorted for a camera with a distortion (docs/model.md section 1). The
+    convergence flag of the undistortion is dropped: use :func:`undistort_pixels`
+    where a strongly distorted lens may fold over."""
+    check_shape("normalize", "uv", uv, (..., 2))
+    if camera.distortion is not None:
+        return undistort_pixels(camera, uv)[0]
+    return _pinhole_normalize(camera, uv)
+
+
+def denormalize(camera: Camera, xy: Array) -> Array:
+    """Undistorted normalized coordinates ``(..., 2)`` -> pixels ``(..., 2)``:
+    distorted (:func:`jaxservo.distort`) if the camera has a distortion, then
+    ``u = fx X + cx``, ``v = fy Y + cy``; the inverse of :func:`normalize`."""
+    check_shape("denormalize", "xy", xy, (..., 2))
+    if camera.distortion is not None:
+        xy = distort(camera.distortion, xy)
+    return _pixels(camera, xy)
+
+
 def ray(camera: Camera, uv: Array) -> Array:
-    """Pixels ``(..., 2)`` -> rays ``m = (X, Y, 1)``, ``(..., 3)``, so that ``p_c = z m``."""
+    """Pixels ``(..., 2)`` -> rays ``m = (X, Y, 1)``, ``(..., 3)``, so that ``p_c = z m``;
+    ``(X, Y)`` are undistorted (:func:`normalize`, which drops the convergence flag:
+    see :func:`undistort_pixels`)."""
     check_shape("ray", "uv", uv, (..., 2))
     xy = normalize(camera, uv)
     return jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], axis=-1)

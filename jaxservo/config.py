@@ -170,6 +170,9 @@ def _coerce(value: Any, tp: Any, field: str) -> Any:
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
+        classes = [a for a in args if dataclasses.is_dataclass(a)]
+        if isinstance(value, dict) and len(classes) == 1:  # a mapping: the dataclass's own errors
+            return _coerce(value, classes[0], field)
         errors = []
         for a in args:
             if a is type(None):

@@ -31,7 +31,7 @@ import numpy as np
 
 from jaxservo._checks import check_shape
 from jaxservo._linalg import safe_norm, solve_small
-from jaxservo.camera import Camera, project, ray
+from jaxservo.camera import Camera, project, ray, undistort_pixels
 from jaxservo.geometry import FACE_PAIRS, TRIPLET_123, TRIPLET_124, Rectangle
 from jaxservo.p3p import p3p_candidates_scalar
 
@@ -272,10 +272,11 @@ def _sanitize_rays(m: Array, d: Array, visible: Array | None):
 
 
 def _camera_ok(camera: Camera) -> Array:
-    """() bool: finite intrinsics with positive focal lengths."""
+    """() bool: finite intrinsics with positive focal lengths, and finite distortion
+    coefficients if the camera has a distortion."""
     k = [jnp.asarray(t) for t in (camera.fx, camera.fy, camera.cx, camera.cy)]
     ok = (k[0] > 0) & (k[1] > 0)
-    for t in k:
+    for t in k + jax.tree_util.tree_leaves(camera.distortion):
         ok = ok & jnp.isfinite(t)
     return ok
 
@@ -284,13 +285,18 @@ def _rays_from_pixels(camera: Camera, uv: Array):
     """Rays of ``uv`` (n, 2) with non-finite pixels, and pixels more than
     :data:`MAX_OUTSIDE` image sizes beyond the border, replaced *before*
     normalizing, so that no derivative (pixels or intrinsics) meets a NaN or an
-    overflow. Returns (m, uv, ok): ``ok`` () says no pixel was replaced and the
-    intrinsics are usable (:func:`_camera_ok`)."""
+    overflow. The rays are undistorted (:func:`jaxservo.undistort_pixels`).
+    Returns (m, uv, ok): ``ok`` () says no pixel was replaced, the intrinsics
+    are usable (:func:`_camera_ok`) and every pixel's undistortion converged."""
     size = jnp.asarray([[camera.width, camera.height]], uv.dtype)
     lo, hi = -0.5 - MAX_OUTSIDE * size, size - 0.5 + MAX_OUTSIDE * size
     good = jnp.isfinite(uv) & (uv >= lo) & (uv <= hi)
     uv = jnp.where(good, uv, jnp.zeros_like(uv))
-    return ray(camera, uv), uv, jnp.all(good) & _camera_ok(camera)
+    if camera.distortion is None:  # the pinhole: the same program as without distortion
+        return ray(camera, uv), uv, jnp.all(good) & _camera_ok(camera)
+    xy, converged = undistort_pixels(camera, uv)
+    m = jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], axis=-1)
+    return m, uv, jnp.all(good) & _camera_ok(camera) & jnp.all(converged)
 
 
 def _convex_in_label_order(uv: Array, tol_px) -> Array:

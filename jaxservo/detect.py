@@ -32,6 +32,7 @@ target is leaving the view).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import cv2
@@ -72,6 +73,11 @@ class DetectorConfig:
         centre, as a fraction of the half-diagonal; ``None``: no marker.
       marker_radius_fraction: the marker's radius as a fraction of the side (for
         the sampling window).
+      gamma: the camera's output gamma (:class:`jaxservo.sensor.SensorModel`'s):
+        grey levels ``y`` are linearized to ``255 (y / 255) ** gamma`` before the
+        edge fit, which assumes levels proportional to light (1: linear). A
+        gamma of 2.2 left uncorrected moves the vertices by 0.14 px (median)
+        when sharp and 0.78 px under a blur of sigma 1.5 px (docs/vision.md).
     """
 
     min_area_px: float = 200.0
@@ -83,6 +89,7 @@ class DetectorConfig:
     max_corner_shift_px: float = 3.0
     marker_fraction: float | None = 0.45
     marker_radius_fraction: float = 0.075
+    gamma: float = 1.0
 
     def check(self, prefix: str = "") -> None:
         p = prefix
@@ -114,6 +121,7 @@ class DetectorConfig:
             "a fraction in (0, 0.25)",
             self.marker_radius_fraction,
         )
+        require(0.2 <= self.gamma <= 5, p + "gamma", "in [0.2, 5] (1: linear levels)", self.gamma)
 
 
 class Detection(NamedTuple):
@@ -144,6 +152,14 @@ def _grey(image: np.ndarray) -> np.ndarray:
     if image.ndim == 3:
         return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     return np.ascontiguousarray(image)
+
+
+def _linear(grey: np.ndarray, gamma: float) -> np.ndarray:
+    """Grey levels (uint8) as float32 levels proportional to light (0-255)."""
+    if gamma == 1.0:
+        return grey.astype(np.float32)
+    lut = (255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.float32)
+    return lut[grey]
 
 
 def signed_area(p: np.ndarray) -> float:
@@ -206,54 +222,263 @@ def _fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     return c, n, float(s[-1] / np.sqrt(len(points)))
 
 
+#: Sample spacing of the cross-edge profiles [px].
+_STEP = 0.25
+#: The profile reaches this many edge widths (the Gaussian sigma of the blur,
+#: :func:`_edge_width`) beyond the edge on either side, where it is flat to
+#: within 0.1 % of the contrast, plus one pixel for the pixel box.
+_BAND_SIGMAS = 3.0
+#: Inside the square the profile stops this many edge widths before the marker
+#: dot's rim (at ``0.45 sqrt(2) / 2 - marker_radius_fraction`` of the side from the
+#: sides next to vertex 1), where the dot's light is below 0.6 % of the contrast.
+_MARKER_SIGMAS = 2.5
+#: Most passes that widen the band to the measured blur (:func:`_refine`).
+_WIDEN_PASSES = 3
+#: The refined vertices may move ``max_corner_shift_px`` plus this many blur
+#: sigmas from the thresholded contour's corners, which blur rounds off.
+_CORNER_SIGMAS = 1.5
+#: The square's inside level is the median grey level within this fraction of the
+#: side of its centre (well away from its edges and from the marker dot).
+_CENTRE_FRACTION = 0.12
+
+
+def _side_frame(poly: np.ndarray, k: int, centre: np.ndarray):
+    """Side ``k`` of ``poly``: its ends ``a, b`` and unit outward normal ``n``."""
+    a, b = poly[k], poly[(k + 1) % 4]
+    t = (b - a) / np.linalg.norm(b - a)
+    n = np.array([t[1], -t[0]])
+    if np.dot(n, 0.5 * (a + b) - centre) < 0:
+        n = -n
+    return a, b, n
+
+
+def _profiles(grey_f, a, b, n, r, edge_margin, count):
+    """Base points (S, 2) along side a-b and their cross-edge profiles (S, R) at
+    offsets ``r`` (R,) [px] along the outward normal ``n``."""
+    s = np.linspace(edge_margin, 1 - edge_margin, max(8, count))
+    base = a[None, :] + s[:, None] * (b - a)[None, :]
+    return base, _sample(grey_f, base[:, None, :] + r[None, :, None] * n[None, None, :])
+
+
+def _edge_cuts(prof, r, inside, outside):
+    """Edge offsets (S,) along the normal from profiles (S, R) at offsets ``r``,
+    normalized between ``inside`` and ``outside`` levels ((S,) or scalars), and
+    the darkness profiles (S, R) (1 inside, 0 outside).
+
+    The edge's offset is the area under the darkness profile: blurring a step by
+    any normalized symmetric kernel (pixel box, multisampling, bilinear sampling,
+    defocus) keeps that area, so the estimate is unbiased where the half-level
+    cut of a box-filtered edge is off by up to 0.09 px, provided the profile
+    reaches the flat levels on both sides and the levels are right."""
+    dark = (outside - prof) / (outside - inside)
+    cut = r[0] + np.sum(0.5 * (dark[:, 1:] + dark[:, :-1]) * np.diff(r)[None, :], axis=1)
+    return cut, dark
+
+
+def _gauss_tail_area(a: np.ndarray) -> np.ndarray:
+    """``integral_a^inf (1 - Phi(x)) dx = phi(a) - a (1 - Phi(a))``, the standard
+    normal's (``Phi`` its distribution function, ``phi`` its density)."""
+    a = np.asarray(a, np.float64)
+    q = 0.5 * _erfc(a / np.sqrt(2.0))
+    return np.exp(-0.5 * a * a) / np.sqrt(2 * np.pi) - a * q
+
+
+_erfc = np.vectorize(math.erfc, otypes=[np.float64])
+
+
+def _untruncate(cut: np.ndarray, lo: float, hi: float, sigma: float, passes: int = 3) -> np.ndarray:
+    """Edge offsets corrected for a profile that stops at ``lo`` < edge < ``hi``
+    [px]: for a step blurred by a Gaussian of ``sigma`` at offset ``e``, the area
+    cut of :func:`_edge_cuts` is ``e + sigma T((e - lo) / sigma) - sigma T((hi - e)
+    / sigma)`` (``T`` :func:`_gauss_tail_area`: the tails outside the band, which
+    the cut takes as fully dark below ``lo`` and fully light above ``hi``);
+    solved for ``e`` by fixed-point passes. Used where the band cannot reach
+    the flat levels (inside small squares, short of the marker dot)."""
+    if sigma <= 0:
+        return cut
+    e = cut
+    for _ in range(passes):
+        e = cut - sigma * (_gauss_tail_area((e - lo) / sigma) - _gauss_tail_area((hi - e) / sigma))
+    return e
+
+
+def _edge_width(dark, r) -> float:
+    """The blur's sigma [px] from darkness profiles (S, R): for a step blurred by a
+    Gaussian of standard deviation sigma, ``integral dark (1 - dark) dr =
+    sigma / sqrt(pi)``; the median over the profiles."""
+    d = np.clip(dark, 0.0, 1.0)
+    w = np.sum(0.5 * ((d * (1 - d))[:, 1:] + (d * (1 - d))[:, :-1]) * np.diff(r)[None, :], axis=1)
+    return float(np.sqrt(np.pi) * np.median(w))
+
+
+def _centre_level(grey_f, poly, centre, side) -> float:
+    """Median grey level within :data:`_CENTRE_FRACTION` of the side of the centre."""
+    rad = max(1.0, _CENTRE_FRACTION * side)
+    g = np.linspace(-rad, rad, 7)
+    offs = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    offs = offs[np.sum(offs * offs, axis=1) <= rad * rad]
+    return float(np.median(_sample(grey_f, centre[None, :] + offs)))
+
+
 def _refine(grey_f: np.ndarray, poly: np.ndarray, cfg: DetectorConfig):
     """Sub-pixel vertices (4, 2) of a convex quadrilateral ``poly`` (cycle order),
-    or a failure reason."""
+    or a failure reason.
+
+    The first pass samples profiles of half-length ``band_px`` across the
+    contour's sides, each normalized by its own ends, and measures the edges and
+    the blur's width sigma (:func:`_edge_width`). Then up to
+    :data:`_WIDEN_PASSES` passes (:func:`_fine_pass`) sample profiles centred on
+    the last lines, reaching :data:`_BAND_SIGMAS` sigma plus a pixel beyond the
+    edge (at least ``band_px``; inside, at most a fifth of the side and short of
+    the marker dot by :data:`_MARKER_SIGMAS` sigma, the cut corrected for the
+    tail left out, :func:`_untruncate`), normalized by one inside level (the
+    square's centre, :func:`_centre_level`) and one outside level per side (the
+    median of the profiles' outer ends), until the measured sigma stops growing.
+    Under a blur of sigma 2 px the ends of a 4 px band are still on the slope:
+    read as the levels, they moved the vertices by 0.6 px (median; 0.002 px now,
+    docs/vision.md)."""
     centre = poly.mean(axis=0)
     sides = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
     band = min(cfg.band_px, 0.2 * sides.min())
-    r = np.arange(-band, band + 1e-9, 0.25)  # along the outward normal [px]
-    lines, rms, contrast = [], [], []
+    r = np.arange(-band, band + 1e-9, _STEP)  # along the outward normal [px]
+    first, widths = [], []
     for k in range(4):
-        a, b = poly[k], poly[(k + 1) % 4]
-        t = (b - a) / np.linalg.norm(b - a)
-        n = np.array([t[1], -t[0]])
-        if np.dot(n, 0.5 * (a + b) - centre) < 0:
-            n = -n
-        s = np.linspace(cfg.edge_margin, 1 - cfg.edge_margin, max(8, int(sides[k])))
-        base = a[None, :] + s[:, None] * (b - a)[None, :]
-        prof = _sample(grey_f, base[:, None, :] + r[None, :, None] * n[None, None, :])  # (S, R)
+        a, b, n = _side_frame(poly, k, centre)
+        base, prof = _profiles(grey_f, a, b, n, r, cfg.edge_margin, int(sides[k]))
         inside, outside = prof[:, :3].mean(axis=1), prof[:, -3:].mean(axis=1)
         good = outside - inside >= cfg.min_contrast
         if good.sum() < 4:
             return None, f"side {k + 1}: too few edge points with contrast >= {cfg.min_contrast:g}"
         idx = np.nonzero(good)[0]
-        # The edge's offset along the normal is the area under the darkness
-        # profile (1 inside, 0 outside): blurring a step by any normalized kernel
-        # (pixel box, multisampling, bilinear sampling) keeps that area, so the
-        # estimate is unbiased where the half-level cut of a box-filtered edge
-        # is off by up to 0.09 px.
-        dark = (outside[idx, None] - prof[idx]) / (outside[idx] - inside[idx])[:, None]
-        cut = r[0] + np.sum(0.5 * (dark[:, 1:] + dark[:, :-1]) * np.diff(r)[None, :], axis=1)
-        pts = base[idx] + cut[:, None] * n[None, :]
-        c, nrm, e = _fit_line(pts)
-        lines.append((c, nrm))
-        rms.append(e)
-        contrast.append(float(np.median(outside[idx] - inside[idx])))
+        cut, dark = _edge_cuts(prof[idx], r, inside[idx, None], outside[idx, None])
+        first.append(_fit_line(base[idx] + cut[:, None] * n[None, :])[:2])
+        widths.append(_edge_width(dark, r))
+    corners = _intersect(first)
+    if isinstance(corners, str):
+        return None, corners
+    # The first pass's band truncates a wide blur's profile, so its sigma is low:
+    # widen the band and measure again until the band covers the blur.
+    sigma, lines = max(widths), first
+    for _ in range(_WIDEN_PASSES):
+        res = _fine_pass(grey_f, corners, sigma, cfg)
+        if isinstance(res, str):
+            return None, res
+        lines, rms, contrast, sigma_new = res
+        corners = _intersect(lines)
+        if isinstance(corners, str):
+            return None, corners
+        if sigma_new <= 1.05 * sigma:
+            break
+        sigma = sigma_new
     rms = np.asarray(rms)
     if rms.max() > cfg.max_line_rms_px:
         return None, f"edge points off a straight line (rms {rms.max():.2f} px > {cfg.max_line_rms_px:g})"
+    # Blur rounds the corners of the thresholded contour by about a sigma.
+    shift = np.linalg.norm(corners - poly, axis=1).max()
+    if shift > cfg.max_corner_shift_px + _CORNER_SIGMAS * sigma:
+        return None, f"refined vertices moved {shift:.1f} px from the contour's corners"
+    return (corners, rms, float(np.median(contrast))), ""
+
+
+def _fine_pass(grey_f, corners, sigma, cfg):
+    """Edges across the sides of ``corners`` for a blur of ``sigma`` [px]: profiles
+    centred on the current lines (see :func:`_refine`). Returns ``(lines, rms,
+    contrast, sigma measured on these profiles)`` or a failure reason."""
+    side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+    reach = max(cfg.band_px, _BAND_SIGMAS * sigma + 1.0)
+    marker_gap = np.inf
+    if cfg.marker_fraction is not None:
+        rim = (0.5 * cfg.marker_fraction - cfg.marker_radius_fraction) * side
+        marker_gap = rim - _MARKER_SIGMAS * sigma
+    r_in = max(1.0, min(reach, 0.2 * side, marker_gap))
+    inside = _centre_level(grey_f, corners, _diagonal_centre(corners), side)
+    return edge_lines(
+        grey_f,
+        corners,
+        sigma,
+        r_in=r_in,
+        r_out=reach,
+        inside=inside,
+        edge_margin=cfg.edge_margin,
+        min_contrast=cfg.min_contrast,
+    )
+
+
+def edge_lines(
+    grey_f: np.ndarray,
+    corners: np.ndarray,
+    sigma: float,
+    *,
+    r_in: float,
+    r_out: float,
+    inside: float,
+    edge_margin: float,
+    min_contrast: float,
+    width: str = "full",
+):
+    """The four sides of a dark convex quadrilateral on a light ground, fitted to
+    sub-pixel by the edge area (:func:`_edge_cuts`): the building block of
+    :func:`detect_square` and :func:`jaxservo.fiducial.detect_markers`.
+
+    Profiles across each side of ``corners`` (4, 2) [px] (cycle order; the sides'
+    middle ``1 - 2 edge_margin``) run from ``r_in`` px inside to ``r_out`` px
+    outside the current line, are normalized between the dark level ``inside``
+    and the median of their outer ends, and their cuts are corrected for a
+    Gaussian blur of ``sigma`` [px] beyond the band (:func:`_untruncate`).
+    ``width``: the blur is measured on the ``"full"`` profiles
+    (:func:`_edge_width`) or on their ``"outer"`` halves only
+    (:func:`_outer_width`: where the inside is not uniform).
+
+    Returns ``(lines [(point, unit normal)] * 4, rms (4,) [px], contrast (4,),
+    the measured sigma [px])``, or a failure reason (a string): a side of
+    contrast below ``min_contrast``, or profiles that leave the image."""
+    h, w = grey_f.shape
+    r = np.arange(-r_in, r_out + 1e-9, _STEP)
+    centre = corners.mean(axis=0)
+    lines, rms, contrast, widths = [], [], [], []
+    for k in range(4):
+        a, b, n = _side_frame(corners, k, centre)
+        base, prof = _profiles(grey_f, a, b, n, r, edge_margin, int(np.linalg.norm(b - a)))
+        ends = np.concatenate([base + r[0] * n, base + r[-1] * n])
+        if ends.min() < 0 or ends[:, 0].max() > w - 1 or ends[:, 1].max() > h - 1:
+            return "partly outside the image (its edge profiles leave it)"
+        outside = float(np.median(prof[:, -3:]))
+        if outside - inside < min_contrast:
+            return f"side {k + 1}: contrast {outside - inside:.0f} < {min_contrast:g}"
+        cut, dark = _edge_cuts(prof, r, inside, outside)
+        cut = _untruncate(cut, r[0], r[-1], sigma)
+        c, nrm, e = _fit_line(base + cut[:, None] * n[None, :])
+        lines.append((c, nrm))
+        rms.append(e)
+        contrast.append(outside - inside)
+        widths.append(_edge_width(dark, r) if width == "full" else _outer_width(dark, r, cut))
+    return lines, rms, contrast, max(widths)
+
+
+def _outer_width(dark: np.ndarray, r: np.ndarray, cut: np.ndarray) -> float:
+    """The blur's sigma [px] from the outer halves of darkness profiles (S, R) at
+    offsets ``r`` (R,), beyond their edges ``cut`` (S,): for a step blurred by a
+    Gaussian of sigma, ``integral_edge^inf dark (1 - dark) dr = sigma / (2
+    sqrt(pi))`` (half of :func:`_edge_width`'s integral)."""
+    d = np.clip(dark, 0.0, 1.0)
+    f = d * (1 - d)
+    dr = np.diff(r)
+    part = np.clip((r[None, 1:] - cut[:, None]) / dr[None, :], 0.0, 1.0)  # of each step beyond the edge
+    wsum = np.sum(part * 0.5 * (f[:, 1:] + f[:, :-1]) * dr[None, :], axis=1)
+    return float(2.0 * np.sqrt(np.pi) * np.median(wsum))
+
+
+def _intersect(lines):
+    """Vertices (4, 2) where side k-1 meets side k (lines as (point, normal)), or
+    a failure reason."""
     corners = np.empty((4, 2))
-    for k in range(4):  # vertex k is where side k-1 meets side k
+    for k in range(4):
         (c0, n0), (c1, n1) = lines[k - 1], lines[k]
         A = np.stack([n0, n1])
         if abs(np.linalg.det(A)) < 1e-6:
-            return None, "two adjacent sides are parallel"
+            return "two adjacent sides are parallel"
         corners[k] = np.linalg.solve(A, np.array([n0 @ c0, n1 @ c1]))
-    shift = np.linalg.norm(corners - poly, axis=1).max()
-    if shift > cfg.max_corner_shift_px:
-        return None, f"refined vertices moved {shift:.1f} px from the contour's corners"
-    return (corners, rms, float(np.median(contrast))), ""
+    return corners
 
 
 def _diagonal_centre(p: np.ndarray) -> np.ndarray:
@@ -313,7 +538,7 @@ def detect_square(
     cands, cut = quad_candidates(grey, cfg)
     if not cands:
         return _fail(PARTLY_OUTSIDE if cut else NO_CANDIDATE)
-    grey_f = grey.astype(np.float32)
+    grey_f = _linear(grey, cfg.gamma)
     found = []
     for poly in cands:
         res, why = _refine(grey_f, poly, cfg)

@@ -26,6 +26,7 @@ import numpy as np
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
 from jaxservo.config import ConfigError, Note, Seed, require
+from jaxservo.distortion import Distortion
 from jaxservo.geometry import Target
 from jaxservo.ibvs import DEPTH_RULES, LEGACY_RULES, Gain, form_index, rule_pair, source_index
 from jaxservo.joint_control import PIGains
@@ -51,6 +52,31 @@ class GainConfig:
 
     def gain(self) -> Gain:
         return Gain(self.l0, self.linf, self.l0_slope)
+
+
+@dataclasses.dataclass(frozen=True)
+class LensConfig:
+    """The camera's lens distortion (OpenCV's Brown-Conrady model, coefficient
+    order and meaning as ``cv2.projectPoints``'s ``distCoeffs``; docs/model.md
+    section 1): radial ``k1, k2, k3``, tangential ``p1, p2``, rational ``k4, k5, k6``."""
+
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+    k4: float = 0.0
+    k5: float = 0.0
+    k6: float = 0.0
+
+    def check(self, prefix: str = "") -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            require(abs(v) <= 10.0, prefix + f.name, "a coefficient in [-10, 10]", v)
+
+    def distortion(self, dtype=None) -> Distortion:
+        d = Distortion(**dataclasses.asdict(self))
+        return d if dtype is None else d.astype(dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,6 +115,9 @@ class RunConfig:
         instead of flagging them.
       compare_rules: also run the same episode under each rule of
         :data:`COMPARED_RULES` (one vmapped batch) and report each one's settling.
+      lens: the camera's lens distortion (null: the ideal pinhole of the MJCF's
+        camera). Images are projected through it, and the controller, which is
+        told the same lens unless a study factor says otherwise, undistorts.
       seed: PRNG seed of the pixel noise.
       dtype: float32 or float64.
     """
@@ -119,6 +148,7 @@ class RunConfig:
     settle_px: float = 1.0
     joint_limits: bool = False
     compare_rules: bool = True
+    lens: LensConfig | None = None
     seed: Seed = 0
     dtype: Literal["float32", "float64"] = "float64"
 
@@ -173,6 +203,8 @@ class RunConfig:
         )
         require(self.settle_px > 0, p + "settle_px", "a positive band [px]", self.settle_px)
         self.gain.check(p + "gain.")
+        if self.lens is not None:
+            self.lens.check(p + "lens.")
 
     def vision(self, *, threshold: float = 0.0) -> VisionSettings:
         """The vision law of this scenario (both simulators)."""
@@ -285,6 +317,10 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
     if arm is None:
         arm = make_arm(load_mj_model(joint_limits=cfg.joint_limits, timestep=cfg.physics_dt))
     dtype = arm.q_min.dtype
+    if cfg.lens is not None:
+        arm = dataclasses.replace(
+            arm, camera=dataclasses.replace(arm.camera, distortion=cfg.lens.distortion(dtype))
+        )
     f = lambda x: jnp.asarray(x, dtype)
     idx, p_o, face = target_face(cfg.target)
     p_o = f(p_o)

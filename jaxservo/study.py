@@ -36,7 +36,7 @@ from jaxservo.camera import in_view
 from jaxservo.config import Label, Seed, require
 from jaxservo.geometry import Rectangle
 from jaxservo.ibvs import DEPTH_RULES, DEPTH_SOURCES, INTERACTION_FORMS, Gain, rule_pair
-from jaxservo.scenario import GainConfig, RunConfig, Scenario, camera_episode
+from jaxservo.scenario import GainConfig, LensConfig, RunConfig, Scenario, camera_episode
 from jaxservo.sim_arm import rollout as arm_rollout
 from jaxservo.sim_camera import ServoSettings
 from jaxservo.sim_camera import rollout as camera_rollout
@@ -147,6 +147,11 @@ FACTORS = (
         lambda x: {"side_error": x},
     ),
     Factor(
+        "lens_k1_error",
+        _level(lambda x: -1.0 <= x <= 1.0, "an error in [-1, 1]"),
+        lambda x: {"lens_k1_error": x},
+    ),
+    Factor(
         "hand_eye_mm",
         _level(lambda x: 0 <= x <= 100, "an error in [0, 100] mm"),
         lambda x: {"hand_eye_mm": x},
@@ -184,6 +189,9 @@ class StudyConfig:
         ``depth_source`` at their defaults).
       focal_error: relative error of the controller's focal lengths (0.01: 1 % long).
       side_error: relative error of the controller's face sides.
+      lens_k1_error: error of the controller's first radial distortion
+        coefficient ``k1`` (added to the true lens's, ``scenario.lens``, or to an
+        ideal lens when that is null): a calibration error of the lens.
       hand_eye_mm, hand_eye_deg: size of the hand-eye error (translation [mm],
         rotation [deg]), in a random direction per pose.
       chunk_size: episodes per device per chunk (bounds memory; the unit saved).
@@ -204,6 +212,7 @@ class StudyConfig:
     latency_frames: tuple[int, ...] = (0,)
     focal_error: tuple[float, ...] = (0.0,)
     side_error: tuple[float, ...] = (0.0,)
+    lens_k1_error: tuple[float, ...] = (0.0,)
     hand_eye_mm: tuple[float, ...] = (0.0,)
     hand_eye_deg: tuple[float, ...] = (0.0,)
     chunk_size: int = 256
@@ -266,6 +275,15 @@ class StudyConfig:
             out.append(row)
         return out
 
+    def base_scenario(self) -> RunConfig:
+        """The scenario the study's episodes start from: ``scenario``, with an
+        ideal lens (all coefficients 0, numerically the pinhole) when the lens
+        error is studied and ``scenario.lens`` is null, so that the controller's
+        camera can carry the erroneous lens."""
+        if self.scenario.lens is None and any(x != 0 for x in self.lens_k1_error):
+            return dataclasses.replace(self.scenario, lens=LensConfig())
+        return self.scenario
+
     @property
     def n_episodes(self) -> int:
         return len(self.conditions) * self.episodes_per_condition
@@ -299,6 +317,9 @@ def condition_fields(sc: Scenario, conds: dict[str, Array], c: Array) -> dict:
     scale = 1.0 + at["focal_error"]
     face = sc.target.face
     side = 1.0 + at["side_error"]
+    lens = cam.distortion  # the true lens (StudyConfig.base_scenario), if any
+    if lens is not None:
+        lens = dataclasses.replace(lens, k1=lens.k1 + at["lens_k1_error"])
     return dict(
         rounding=at["rounding"],
         noise_px=at["noise_px"],
@@ -306,7 +327,7 @@ def condition_fields(sc: Scenario, conds: dict[str, Array], c: Array) -> dict:
         depth_source=at["depth_source"],
         gain=Gain(at["gain_l0"], at["gain_linf"], at["gain_l0_slope"]),
         latency=at["latency_frames"] > 0.5,
-        camera_model=dataclasses.replace(cam, fx=cam.fx * scale, fy=cam.fy * scale),
+        camera_model=dataclasses.replace(cam, fx=cam.fx * scale, fy=cam.fy * scale, distortion=lens),
         face_model=Rectangle(face.a * side, face.b * side),
     )
 

@@ -82,7 +82,7 @@ def _compiled(cfg: StudyConfig):
 def setup(cfg: StudyConfig):
     """The study's base scenario and condition arrays (host-side, once)."""
     try:
-        sc = build_scenario(cfg.scenario)
+        sc = build_scenario(cfg.base_scenario())
     except cfgmod.ConfigError as e:
         raise e.under("scenario.") from None
     return jax.device_get((sc, condition_arrays(cfg, sc.arm.q_min.dtype)))

@@ -254,11 +254,19 @@ def _materialize(z: Array, valid: Array) -> tuple[Array, Array]:
 
 def feature_error(camera: Camera, uv: Array, uv_star: Array) -> Array:
     """``e = s - s*`` (8,): the normalized-coordinate difference of the pixels
-    ``uv`` and ``uv_star`` (4, 2), as ``(uv - uv*) / f``, so that equal pixels
-    give exactly zero (``normalize(uv) - normalize(uv*)`` can differ by an ulp
-    wherever XLA evaluates the two normalizations in different kernels)."""
-    d = uv - uv_star
-    return jnp.stack([d[:, 0] / camera.fx, d[:, 1] / camera.fy], axis=-1).reshape(-1)
+    ``uv`` and ``uv_star`` (4, 2), so that equal pixels give exactly zero.
+
+    Pinhole: ``(uv - uv*) / f`` (``normalize(uv) - normalize(uv*)`` can differ by
+    an ulp wherever XLA evaluates the two normalizations in different kernels).
+    With a distortion: ``normalize(uv) - normalize(uv*)`` (undistorted), replaced
+    for each point whose pixels equal ``uv*``'s by the linearization
+    ``d normalize(uv*) (uv - uv*)``: exactly zero there, with the same derivative."""
+    if camera.distortion is None:
+        d = uv - uv_star
+        return jnp.stack([d[:, 0] / camera.fx, d[:, 1] / camera.fy], axis=-1).reshape(-1)
+    xy_star, lin = jax.jvp(lambda u: normalize(camera, u), (uv_star,), (uv - uv_star,))
+    same = jnp.all(uv == uv_star, axis=-1, keepdims=True)
+    return jnp.where(same, lin, normalize(camera, uv) - xy_star).reshape(-1)
 
 
 def _model(episode) -> tuple[Camera, Array, Array]:

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 import jaxservo as js
-from jaxservo import detect, render
+from jaxservo import detect, render, synthetic
 from jaxservo.arm import load_mj_model, make_arm
 from jaxservo.arm_c import c_controller, rollout_c
 from jaxservo.camera import project
@@ -55,36 +55,10 @@ def scene():
         yield m, arm, r
 
 
-def _coverage(poly: np.ndarray, x0: int, y0: int, w: int, h: int) -> np.ndarray:
-    """Fraction (h, w) of each pixel of the window at (x0, y0) inside the convex
-    polygon ``poly`` (n, 2), from an 8 x 8 grid of point samples per pixel."""
-    offs = (np.arange(SS) + 0.5) / SS - 0.5
-    xs = (x0 + np.arange(w)[:, None] + offs[None, :]).reshape(-1)
-    ys = (y0 + np.arange(h)[:, None] + offs[None, :]).reshape(-1)
-    X, Y = np.meshgrid(xs, ys)
-    inside = np.ones(X.shape, bool)
-    sign = np.sign(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1]))
-    for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
-        inside &= sign * ((b[0] - a[0]) * (Y - a[1]) - (b[1] - a[1]) * (X - a[0])) >= 0
-    return inside.reshape(h, SS, w, SS).mean(axis=(1, 3))
-
-
 def _synthetic(uv: np.ndarray, size=(1280, 1024), marker: np.ndarray | None = None, noise=0.0, seed=0):
-    """A grey image of a black quad (vertices uv (4, 2) in label order) on a light
-    ground, each pixel (u, v) integrating [u +- 0.5] x [v +- 0.5] (an exact
-    oracle up to the 8 x 8 sampling), with an optional light marker polygon."""
-    w, h = size
-    img = np.full((h, w), 230.0)
-    for poly, level in ((uv[[0, 1, 3, 2]], 20.0), (marker, 230.0)):
-        if poly is None:
-            continue
-        lo = np.maximum(np.floor(poly.min(axis=0)).astype(int) - 1, 0)
-        hi = np.minimum(np.ceil(poly.max(axis=0)).astype(int) + 2, [w, h])
-        if np.any(hi <= lo):
-            continue
-        cov = _coverage(poly, lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1])
-        win = img[lo[1] : hi[1], lo[0] : hi[0]]
-        win[:] = win * (1 - cov) + level * cov
+    """:func:`jaxservo.synthetic.square_image` (exact pixel coverage, 8 x 8 samples
+    per pixel), with optional Gaussian grey-level noise of ``noise``."""
+    img = synthetic.square_image(uv, size, marker, supersample=SS).astype(np.float64)
     if noise:
         img += noise * np.random.default_rng(seed).standard_normal(img.shape)
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
@@ -241,7 +215,13 @@ def test_servo_from_images_matches_the_c_loop(scene, tmp_path):
         rounding=False,
         settle_px=2.0,  # near the goal, sub-pixel changes kick the ill-conditioned L_hat by ~1 px
     )
-    cfg = VisionServoConfig(scenario=sc_cfg, supersample=1, compare_mjx=False, strip_frames=4)
+    # Supersampled 2x (the shipped config's default): with the renderer's 4x
+    # multisampling alone, the nearly pixel-aligned edges near the goal are
+    # quantized to quarter-pixel coverage steps, the vertices move by up to 0.3 px
+    # from frame to frame, and the kicks they give the ill-conditioned L_hat decide
+    # when a 2 px band is entered for good (settling 2.4-3.2 s against the C loop's
+    # 2.2 s, depending on the detector's details); 2x: 0.16 px, 2.21 s.
+    cfg = VisionServoConfig(scenario=sc_cfg, supersample=2, compare_mjx=False, strip_frames=4)
     res = vision_runner.run_servo_job(cfg, tmp_path)
     s, h = res["summary"], res["history"]
     assert s["detection_failures"] == 0 and h["detected"].all()
