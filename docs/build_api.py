@@ -36,6 +36,8 @@ SECTIONS = (
     ("jaxservo.tune", "Gain tuning"),
     ("jaxservo.tune_runner", "Running a tuning"),
     ("jaxservo.render", "Rendering"),
+    ("jaxservo.scene", "Scenes with a calibration board"),
+    ("jaxservo.calibrate", "Camera and hand-eye calibration"),
     ("jaxservo.sensor", "The camera sensor (noise, blur, gamma, JPEG)"),
     ("jaxservo.synthetic", "Synthetic images (the detector's oracle)"),
     ("jaxservo.detect", "Vertex detection"),

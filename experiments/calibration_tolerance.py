@@ -14,10 +14,14 @@ camera backend, from the same initial poses per level:
   rotation, in a random direction per pose (on the free camera: the frame in
   which the commanded twist is applied).
 
-Success is the study's ``converged`` column (the exact image ends inside the
-1 px band). Per level: the success rate with its 95 % Wilson interval; per
-error: the largest level whose rate is at least 95 % (``tolerated``) and the
-first level below it.
+Success: the exact image ends within ``SUCCESS_PX`` = 3 px of the desired one
+(the study's ``final_true_pixel_error_px``). With integer pixels a perfectly
+calibrated controller ends up to 2.45 px away (128 poses): rounding flips near
+the goal drive the ill-conditioned 2 cm square along its weak direction, so the
+study's ``converged`` (1 px band) holds for 91 % of the poses at zero error and
+does not measure calibration (its rate is reported too). Per level: the success
+rate with its 95 % Wilson interval; per error: the largest level up to which
+every level's rate is at least 95 % (``tolerated``) and the first level below.
 
   python experiments/calibration_tolerance.py [--episodes 128] [--out results/calibration_tolerance]
 
@@ -58,6 +62,8 @@ SWEEPS = {
     "hand_eye_deg": (0.0, 2.0, 5.0, 10.0, 20.0, 40.0),
 }
 TARGET = 0.95
+#: Success: the final exact image within this many px of the desired one.
+SUCCESS_PX = 3.0
 
 
 def study_config(base: StudyConfig, error: str, levels, episodes: int) -> StudyConfig:
@@ -78,15 +84,17 @@ def study_config(base: StudyConfig, error: str, levels, episodes: int) -> StudyC
 def summarize(df: pd.DataFrame, error: str) -> dict:
     rows = []
     for level, g in df[df["start_ok"]].groupby(error):
-        k, n = int(g["converged"].sum()), len(g)
+        k, n = int((g["final_true_pixel_error_px"] <= SUCCESS_PX).sum()), len(g)
         lo, hi = wilson_interval(k, n)
         rows.append(
             {
                 "level": float(level),
-                "converged": k,
+                "success": k,
                 "episodes": n,
                 "rate": k / n,
                 "ci95": [float(lo), float(hi)],
+                "converged_1px_rate": float(g["converged"].mean()),
+                "final_true_px_p95": float(g["final_true_pixel_error_px"].quantile(0.95)),
             }
         )
     rows.sort(key=lambda r: r["level"])
@@ -124,8 +132,9 @@ def main() -> None:
         results.append(res)
         for r in res["levels"]:
             print(
-                f"  {error} = {r['level']:<6g} converged {r['converged']:4d} / {r['episodes']:<4d}"
-                f" = {100 * r['rate']:5.1f} %  (95 % CI {100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f})",
+                f"  {error} = {r['level']:<6g} success {r['success']:4d} / {r['episodes']:<4d}"
+                f" = {100 * r['rate']:5.1f} %  (95 % CI {100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f});"
+                f" 1 px band {100 * r['converged_1px_rate']:.1f} %; final p95 {r['final_true_px_p95']:.2f} px",
                 flush=True,
             )
         print(
@@ -133,7 +142,7 @@ def main() -> None:
         )
     doc = {
         "what": "servo success against each calibration error alone (camera backend, the paper's scenario)",
-        "success": "the study's converged column",
+        "success": f"final_true_pixel_error_px <= {SUCCESS_PX} px",
         "target_rate": TARGET,
         "lens_of_the_lens_sweep": dataclasses.asdict(LENS),
         "episodes_per_level": args.episodes,

@@ -8,8 +8,10 @@ studies over both (``StudyConfig``, ``run_study``), gain tuning by gradient
 descent through the rollout (``TuneConfig``, ``run_tune``), and rendered images
 with OpenCV vertex detection in the loop (``Renderer``, ``detect_square``,
 ``run_vision_depth``, ``servo_from_images``) through a sensor model
-(``SensorModel``, ``apply_sensor``), and fiducial targets (ArUco and AprilTag
-markers and boards: ``detect_markers``, ``detect_board``). Every numerical
+(``SensorModel``, ``apply_sensor``), fiducial targets (ArUco and AprilTag
+markers and boards: ``detect_markers``, ``detect_board``), lens distortion in
+rendered images, and camera and hand-eye calibration from rendered views of a
+ChArUco board (``CalibrateConfig``, ``run_calibration``, ``load_calibration``). Every numerical
 function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
@@ -22,6 +24,16 @@ from jaxservo.arm import (
     make_arm,
     manipulability,
     solve_ik,
+)
+from jaxservo.calibrate import (
+    HAND_EYE_METHODS,
+    CalibrateConfig,
+    CalibrationError,
+    calibrate_intrinsics,
+    detect_charuco,
+    hand_eye,
+    load_calibration,
+    run_calibration,
 )
 from jaxservo.camera import (
     Camera,
@@ -51,7 +63,7 @@ from jaxservo.depth import (
     two_triplet_depths,
 )
 from jaxservo.detect import Detection, DetectorConfig, detect_square
-from jaxservo.distortion import Distortion, distort, undistort
+from jaxservo.distortion import Distortion, LensConfig, distort, undistort
 from jaxservo.fiducial import (
     BoardDetection,
     FiducialConfig,
@@ -97,10 +109,19 @@ from jaxservo.ibvs import (
 )
 from jaxservo.joint_control import PIGains, PIState, pi_torque
 from jaxservo.p3p import p3p_candidates
-from jaxservo.render import Renderer, RenderError, gl_backend
+from jaxservo.render import (
+    Renderer,
+    RenderError,
+    distort_image,
+    distortion_maps,
+    gl_backend,
+    lens_margin,
+    mujoco_camera,
+)
 from jaxservo.runtime import configure_jax
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
+from jaxservo.scene import Board, board_model, board_pose, set_board_pose
 from jaxservo.sensor import SensorModel, apply_sensor
 from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
 from jaxservo.sim_arm import rollout as rollout_arm
@@ -130,7 +151,10 @@ __all__ = [
     "ArmHistory",
     "ArmRollout",
     "ArmSettings",
+    "Board",
     "BoardDetection",
+    "CalibrateConfig",
+    "CalibrationError",
     "Camera",
     "ConfigError",
     "Controller",
@@ -147,9 +171,11 @@ __all__ = [
     "FACE_PAIRS",
     "FiducialConfig",
     "Gain",
+    "HAND_EYE_METHODS",
     "History",
     "INTERACTION_FORMS",
     "LEGACY_RULES",
+    "LensConfig",
     "LossConfig",
     "MarkerDetection",
     "PIGains",
@@ -177,8 +203,11 @@ __all__ = [
     "VisionServoConfig",
     "VisionSettings",
     "apply_sensor",
+    "board_model",
     "board_points",
+    "board_pose",
     "build_scenario",
+    "calibrate_intrinsics",
     "camera_jacobian",
     "camera_to_mujoco",
     "condition_summary",
@@ -189,9 +218,12 @@ __all__ = [
     "depth_from_triplet",
     "depths_of",
     "detect_board",
+    "detect_charuco",
     "detect_markers",
     "detect_square",
     "distort",
+    "distort_image",
+    "distortion_maps",
     "episode_loss",
     "episode_metrics",
     "episodes_from",
@@ -202,12 +234,15 @@ __all__ = [
     "format_condition_summary",
     "gl_backend",
     "grid_board",
+    "hand_eye",
     "ibvs_controller",
     "in_view",
     "interaction_estimate",
     "interaction_matrix",
     "interval_yerr",
     "joint_velocity",
+    "lens_margin",
+    "load_calibration",
     "load_mj_model",
     "load_study",
     "load_tune",
@@ -218,6 +253,7 @@ __all__ = [
     "marker_face",
     "marker_image",
     "marker_points",
+    "mujoco_camera",
     "mujoco_to_camera",
     "newton_triplet",
     "normalize",
@@ -234,6 +270,7 @@ __all__ = [
     "rollout_arm",
     "rollout_camera",
     "rotation_mujoco_to_camera",
+    "run_calibration",
     "run_scenario",
     "run_study",
     "run_tune",
@@ -243,6 +280,7 @@ __all__ = [
     "saturate",
     "se3_exp",
     "servo_from_images",
+    "set_board_pose",
     "so3_exp",
     "so3_log",
     "solve_ik",

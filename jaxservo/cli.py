@@ -8,6 +8,7 @@ simulated in JAX and MJX (a free camera and a 6-DOF eye-in-hand arm).
   jaxservo merge DIR      merge and summarise a study folder's chunks
   jaxservo tune           tune the gains through the rollout with optax (resumable)
   jaxservo vision depth|servo   rendered images and OpenCV vertex detection in the loop
+  jaxservo calibrate      camera and hand-eye calibration from rendered ChArUco views
 
 Every job takes ``--config FILE`` (default: its built-in configuration),
 ``--out DIR``, ``--force`` (write into a folder that holds other files) and
@@ -182,6 +183,18 @@ def _vision(cfg, out: Path, args) -> dict:
     return {"text": res["text"], "figures": res["figures"], "files": {"results": out}}
 
 
+def _calibrate(cfg, out: Path, args) -> dict:
+    from jaxservo import config as cfgmod
+    from jaxservo import io
+    from jaxservo.calibrate import format_calibration, run_calibration
+
+    res = run_calibration(cfg, _progress)
+    text = format_calibration(res)
+    io.atomic_write_text(out / "calibration.txt", text + "\n")
+    io.write_yaml(out / "calibration.yaml", {"config": cfgmod.to_dict(cfg), **res, **io.provenance()})
+    return {"text": text, "figures": [], "files": {"calibration": out / "calibration.yaml"}}
+
+
 def _nested_scenario_reachable(cfg) -> None:
     _scenario_reachable(cfg.scenario, "scenario.")
 
@@ -200,6 +213,7 @@ def _resumable(name: str, config: type, run) -> _Job:
 
 
 def _jobs() -> dict[str, _Job]:
+    from jaxservo.calibrate import CalibrateConfig
     from jaxservo.compare import CompareConfig
     from jaxservo.paper import DepthTablesConfig
     from jaxservo.scenario import RunConfig
@@ -218,6 +232,7 @@ def _jobs() -> dict[str, _Job]:
         "vision-servo": _Job(
             "vision-servo", VisionServoConfig, _vision, preflight=_nested_scenario_reachable
         ),
+        "calibrate": _Job("calibrate", CalibrateConfig, _calibrate),
     }
 
 
@@ -375,6 +390,7 @@ def _parser() -> argparse.ArgumentParser:
         ("run", "the paper's eye-in-hand arm experiment in MJX (Figs. 5-9)"),
         ("depth-tables", "reproduce the paper's depth Tables I-VIII"),
         ("compare-opencv", "compare the depth solvers with OpenCV's"),
+        ("calibrate", "camera intrinsics and hand-eye calibration from rendered ChArUco board views"),
     ):
         job_parser(name, help_)
     p = job_parser("study", "a Monte Carlo sensitivity study (run again to resume)", positional=True)
@@ -455,6 +471,7 @@ def _main(argv: list[str] | None) -> int:
         _err(str(e))
         return EXIT_BAD_INPUT
     except Exception as e:
+        from jaxservo.calibrate import CalibrationError
         from jaxservo.render import RenderError
         from jaxservo.study_runner import FinishError, StudyError
         from jaxservo.tune_runner import TuneError
@@ -462,7 +479,7 @@ def _main(argv: list[str] | None) -> int:
         if isinstance(e, StudyError | TuneError) and not isinstance(e, FinishError):
             _err(str(e))
             return EXIT_BAD_INPUT
-        if isinstance(e, RenderError | OSError | FinishError):
+        if isinstance(e, RenderError | OSError | FinishError | CalibrationError):
             _err(f"{type(e).__name__}: {e}")
             return 1
         raise

@@ -17,6 +17,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Literal, NamedTuple
 
 import jax
@@ -26,7 +27,7 @@ import numpy as np
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
 from jaxservo.config import ConfigError, Note, Seed, require
-from jaxservo.distortion import Distortion
+from jaxservo.distortion import LensConfig
 from jaxservo.geometry import Target
 from jaxservo.ibvs import DEPTH_RULES, LEGACY_RULES, Gain, form_index, rule_pair, source_index
 from jaxservo.joint_control import PIGains
@@ -52,31 +53,6 @@ class GainConfig:
 
     def gain(self) -> Gain:
         return Gain(self.l0, self.linf, self.l0_slope)
-
-
-@dataclasses.dataclass(frozen=True)
-class LensConfig:
-    """The camera's lens distortion (OpenCV's Brown-Conrady model, coefficient
-    order and meaning as ``cv2.projectPoints``'s ``distCoeffs``; docs/model.md
-    section 1): radial ``k1, k2, k3``, tangential ``p1, p2``, rational ``k4, k5, k6``."""
-
-    k1: float = 0.0
-    k2: float = 0.0
-    p1: float = 0.0
-    p2: float = 0.0
-    k3: float = 0.0
-    k4: float = 0.0
-    k5: float = 0.0
-    k6: float = 0.0
-
-    def check(self, prefix: str = "") -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            require(abs(v) <= 10.0, prefix + f.name, "a coefficient in [-10, 10]", v)
-
-    def distortion(self, dtype=None) -> Distortion:
-        d = Distortion(**dataclasses.asdict(self))
-        return d if dtype is None else d.astype(dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +94,12 @@ class RunConfig:
       lens: the camera's lens distortion (null: the ideal pinhole of the MJCF's
         camera). Images are projected through it, and the controller, which is
         told the same lens unless a study factor says otherwise, undistorts.
+      calibration: null (the controller is told the true camera and hand-eye
+        transform), or the path (from the working directory) of a
+        ``calibration.yaml`` written by ``jaxservo calibrate``: the controller's
+        intrinsics, lens and hand-eye transform are then the calibrated ones.
+      calibration_method: which of the file's hand-eye results to use (one of
+        :data:`jaxservo.calibrate.HAND_EYE_METHODS`).
       seed: PRNG seed of the pixel noise.
       dtype: float32 or float64.
     """
@@ -149,6 +131,8 @@ class RunConfig:
     joint_limits: bool = False
     compare_rules: bool = True
     lens: LensConfig | None = None
+    calibration: str | None = None
+    calibration_method: Literal["TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS"] = "ANDREFF"
     seed: Seed = 0
     dtype: Literal["float32", "float64"] = "float64"
 
@@ -205,6 +189,12 @@ class RunConfig:
         self.gain.check(p + "gain.")
         if self.lens is not None:
             self.lens.check(p + "lens.")
+        require(
+            self.calibration is None or Path(self.calibration).is_file(),
+            p + "calibration",
+            "null or an existing calibration.yaml (written by jaxservo calibrate)",
+            self.calibration,
+        )
 
     def vision(self, *, threshold: float = 0.0) -> VisionSettings:
         """The vision law of this scenario (both simulators)."""
@@ -379,12 +369,37 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         rounding=jnp.asarray(cfg.rounding),
         z_const=f(cfg.z_const),
         latency=jnp.asarray(cfg.latency_frames == 1),
-        camera_model=arm.camera,
         face_model=jax.tree.map(f, face),
-        R_f_c_model=arm.R_f_c,
-        t_f_c_model=arm.t_f_c,
+        **_controller_model(cfg, arm),
     )
     return Scenario(arm, Target(p_o, jax.tree.map(f, face)), episode, q_star, R_s, t_s)
+
+
+def _controller_model(cfg: RunConfig, arm: Arm) -> dict:
+    """The camera and hand-eye transform the controller is told: the true ones, or
+    ``cfg.calibration``'s (:func:`jaxservo.calibrate.load_calibration`)."""
+    if cfg.calibration is None:
+        return dict(camera_model=arm.camera, R_f_c_model=arm.R_f_c, t_f_c_model=arm.t_f_c)
+    from jaxservo.calibrate import load_calibration  # I/O, and only here
+
+    dtype = arm.q_min.dtype
+    try:
+        cam, R_f_c, t_f_c = load_calibration(cfg.calibration, cfg.calibration_method, dtype)
+    except (OSError, KeyError, TypeError, ValueError, ConfigError) as e:
+        raise ConfigError(
+            "calibration", "a calibration.yaml written by jaxservo calibrate", Note(f"{cfg.calibration}: {e}")
+        ) from None
+    if (cam.width, cam.height) != (arm.camera.width, arm.camera.height):
+        raise ConfigError(
+            "calibration",
+            f"a calibration of the {arm.camera.width} x {arm.camera.height} camera",
+            Note(f"{cfg.calibration}: image size {cam.width} x {cam.height}"),
+        )
+    if R_f_c is None:  # intrinsics only: the true hand-eye transform
+        R_f_c, t_f_c = arm.R_f_c, arm.t_f_c
+    return dict(
+        camera_model=cam, R_f_c_model=jnp.asarray(R_f_c, dtype), t_f_c_model=jnp.asarray(t_f_c, dtype)
+    )
 
 
 def episodes_from(sc: Scenario, offsets: jax.Array, rotations: jax.Array):

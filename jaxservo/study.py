@@ -34,9 +34,10 @@ import numpy as np
 from jaxservo.arm import solve_ik
 from jaxservo.camera import in_view
 from jaxservo.config import Label, Seed, require
+from jaxservo.distortion import LensConfig
 from jaxservo.geometry import Rectangle
 from jaxservo.ibvs import DEPTH_RULES, DEPTH_SOURCES, INTERACTION_FORMS, Gain, rule_pair
-from jaxservo.scenario import GainConfig, LensConfig, RunConfig, Scenario, camera_episode
+from jaxservo.scenario import GainConfig, RunConfig, Scenario, camera_episode
 from jaxservo.sim_arm import rollout as arm_rollout
 from jaxservo.sim_camera import ServoSettings
 from jaxservo.sim_camera import rollout as camera_rollout
@@ -190,8 +191,10 @@ class StudyConfig:
       focal_error: relative error of the controller's focal lengths (0.01: 1 % long).
       side_error: relative error of the controller's face sides.
       lens_k1_error: error of the controller's first radial distortion
-        coefficient ``k1`` (added to the true lens's, ``scenario.lens``, or to an
-        ideal lens when that is null): a calibration error of the lens.
+        coefficient ``k1`` (added to its nominal lens's: the calibrated one if
+        ``scenario.calibration`` is given, else the true ``scenario.lens``, or
+        an ideal lens when that is null): a calibration error of the lens.
+        Every error factor is relative to the controller's nominal model.
       hand_eye_mm, hand_eye_deg: size of the hand-eye error (translation [mm],
         rotation [deg]), in a random direction per pose.
       chunk_size: episodes per device per chunk (bounds memory; the unit saved).
@@ -313,11 +316,11 @@ def condition_fields(sc: Scenario, conds: dict[str, Array], c: Array) -> dict:
     """The effect of condition ``c``'s factors on the episode: the vision-law
     fields (:data:`jaxservo.vision_law.LAW_FIELDS`) they set, by keyword."""
     at = {k: v[c] for k, v in conds.items()}
-    cam = sc.arm.camera
+    cam = sc.episode.camera_model  # the controller's nominal camera (the true one, or calibrated)
     scale = 1.0 + at["focal_error"]
     face = sc.target.face
     side = 1.0 + at["side_error"]
-    lens = cam.distortion  # the true lens (StudyConfig.base_scenario), if any
+    lens = cam.distortion  # the nominal lens (StudyConfig.base_scenario), if any
     if lens is not None:
         lens = dataclasses.replace(lens, k1=lens.k1 + at["lens_k1_error"])
     return dict(
@@ -478,7 +481,9 @@ def episode_metrics(cfg: StudyConfig, sc: Scenario, conds: dict, index: Array) -
     d = draw_episode(cfg, sc, conds, index, arm=arm)
     fields = condition_fields(sc, conds, d.condition)
     if arm:
-        fields.update(R_f_c_model=sc.arm.R_f_c @ d.R_err, t_f_c_model=sc.arm.t_f_c + sc.arm.R_f_c @ d.t_err)
+        # The hand-eye error is relative to the controller's nominal transform.
+        R_f_c, t_f_c = sc.episode.R_f_c_model, sc.episode.t_f_c_model
+        fields.update(R_f_c_model=R_f_c @ d.R_err, t_f_c_model=t_f_c + R_f_c @ d.t_err)
     else:
         fields.update(R_c_m=d.R_err, t_c_m=d.t_err)
     episode = backend_episode(cfg.backend, sc, d.offset, d.R_off, d.q0, **fields)

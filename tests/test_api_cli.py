@@ -9,6 +9,7 @@ import pytest
 
 import jaxservo
 from jaxservo import config as cfgmod
+from jaxservo.calibrate import CalibrateConfig
 from jaxservo.cli import main
 from jaxservo.compare import CompareConfig, compare_with_opencv
 from jaxservo.paper import DepthTablesConfig
@@ -87,6 +88,7 @@ def test_bad_config_names_the_field(tmp_path, capsys, yaml_text, field):
 
 
 CONFIG_CLASSES = {
+    "calibrate": CalibrateConfig,
     "compare": CompareConfig,
     "depth": DepthTablesConfig,
     "run": RunConfig,

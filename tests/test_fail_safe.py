@@ -47,9 +47,12 @@ def _command(name: str) -> list[str]:
     stem = name.removesuffix(".yaml")
     if stem.startswith("vision_"):
         return ["vision", stem.removeprefix("vision_")]
-    return {"compare_opencv": ["compare-opencv"], "sensitivity": ["study"], "tune": ["tune"]}.get(
-        stem, ["depth-tables"] if stem.startswith("depth_tables") else ["run"]
-    )
+    return {
+        "calibrate": ["calibrate"],
+        "compare_opencv": ["compare-opencv"],
+        "sensitivity": ["study"],
+        "tune": ["tune"],
+    }.get(stem, ["depth-tables"] if stem.startswith("depth_tables") else ["run"])
 
 
 def _config_class(name: str):

@@ -20,7 +20,8 @@ import pytest
 
 from jaxservo import config as cfgmod
 from jaxservo.camera import project
-from jaxservo.scenario import LensConfig, RunConfig, build_scenario
+from jaxservo.distortion import LensConfig
+from jaxservo.scenario import RunConfig, build_scenario
 from jaxservo.study import CONDITION_COLUMNS, StudyConfig, condition_arrays, condition_fields
 from jaxservo.study_runner import run_study
 from jaxservo.transforms import world_to_camera

@@ -1,0 +1,193 @@
+"""The shipped scene with a ChArUco calibration board (issue 18, calibration).
+
+:func:`board_model` loads the shipped MJCF (:func:`jaxservo.arm.model_path`)
+as an ``mujoco.MjSpec``, adds a ChArUco board (a chessboard whose white squares
+hold ArUco markers: OpenCV's ``cv2.aruco.CharucoBoard``) as the texture of a
+thin box geom ``board`` of the world body, and compiles it. The cameras ``eye``
+and ``probe`` and everything else are kept.
+
+Board frame ``b`` (OpenCV's): origin at the chessboard's top-left outer corner,
+x along the rows, y down the columns of the printed image, z into the board
+(the camera looks at the printed face along +z). Its corners are
+``Board.corners()`` (OpenCV's ``getChessboardCorners``, ids in row-major order).
+The board's pose ``(R_w_b, t_w_b)`` is set at build time or later with
+:func:`set_board_pose` on a model (before a :class:`jaxservo.render.Renderer`
+copies it). Units: metres.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from jaxservo.arm import load_mj_model, model_path
+from jaxservo.config import require
+
+#: Geom name of the board.
+BOARD_GEOM = "board"
+#: The printed face's frame in the geom's frame: the box's +z face is printed;
+#: MuJoCo maps the texture's row 0 to the face's +y edge, so b = (x, -y, -z) of g.
+_R_G_B = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclasses.dataclass(frozen=True)
+class Board:
+    """A ChArUco board (a config section too).
+
+    Attributes:
+      squares_x, squares_y: chessboard squares along x and y.
+      square_mm: side of a square [mm].
+      marker_mm: side of an ArUco marker inside a white square [mm].
+      dictionary: OpenCV's predefined ArUco dictionary (``cv2.aruco.DICT_*`` name).
+      margin_squares: white border around the chessboard [squares].
+      texels_per_square: texture resolution (each square is exactly this many texels,
+        so its corners are texel boundaries).
+      thickness_mm: the box's thickness [mm].
+    """
+
+    squares_x: int = 7
+    squares_y: int = 5
+    square_mm: float = 25.0
+    marker_mm: float = 18.0
+    dictionary: str = "DICT_4X4_50"
+    margin_squares: float = 0.5
+    texels_per_square: int = 96
+    thickness_mm: float = 2.0
+
+    def check(self, prefix: str = "") -> None:
+        p = prefix
+        for name in ("squares_x", "squares_y"):
+            v = getattr(self, name)
+            require(3 <= v <= 20, p + name, "an integer in [3, 20]", v)
+        require(1.0 <= self.square_mm <= 200.0, p + "square_mm", "a length in [1, 200] mm", self.square_mm)
+        require(
+            0.2 * self.square_mm <= self.marker_mm < self.square_mm,
+            p + "marker_mm",
+            "a length in [0.2, 1) x square_mm",
+            self.marker_mm,
+        )
+        names = [n for n in dir(_aruco()) if n.startswith("DICT_")]
+        require(self.dictionary in names, p + "dictionary", "an OpenCV DICT_* name", self.dictionary)
+        require(0.0 <= self.margin_squares <= 3.0, p + "margin_squares", "in [0, 3]", self.margin_squares)
+        require(
+            16 <= self.texels_per_square <= 256,
+            p + "texels_per_square",
+            "an integer in [16, 256]",
+            self.texels_per_square,
+        )
+        require(0.1 <= self.thickness_mm <= 20.0, p + "thickness_mm", "in [0.1, 20] mm", self.thickness_mm)
+
+    @property
+    def size(self) -> tuple[float, float]:
+        """The chessboard's width and height [m] (without the margin)."""
+        s = self.square_mm * 1e-3
+        return self.squares_x * s, self.squares_y * s
+
+    def opencv(self):
+        """The ``cv2.aruco.CharucoBoard`` (lengths in metres)."""
+        aruco = _aruco()
+        dictionary = aruco.getPredefinedDictionary(getattr(aruco, self.dictionary))
+        return aruco.CharucoBoard(
+            (self.squares_x, self.squares_y), self.square_mm * 1e-3, self.marker_mm * 1e-3, dictionary
+        )
+
+    def corners(self) -> np.ndarray:
+        """The inner chessboard corners ``((squares_x - 1) (squares_y - 1), 3)`` [m] in
+        the board frame, row-major (their ChArUco ids)."""
+        return np.asarray(self.opencv().getChessboardCorners(), np.float64).reshape(-1, 3)
+
+    def image(self) -> np.ndarray:
+        """The printed face, ``(H, W)`` uint8, row 0 at the board's y = -margin: the
+        chessboard of ``texels_per_square`` texels a square plus a white margin."""
+        n = self.texels_per_square
+        img = self.opencv().generateImage(
+            (self.squares_x * n, self.squares_y * n), marginSize=0, borderBits=1
+        )
+        pad = int(round(self.margin_squares * n))
+        return np.pad(img, pad, constant_values=255)
+
+
+def _aruco():
+    import cv2
+
+    return cv2.aruco
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(R, np.float64).reshape(-1))
+    return q
+
+
+def _geom_pose(board: Board, R_w_b, t_w_b) -> tuple[np.ndarray, np.ndarray]:
+    """The box geom's ``(pos, quat)`` for the board frame's pose in the world."""
+    R_w_b, t_w_b = np.asarray(R_w_b, np.float64), np.asarray(t_w_b, np.float64)
+    w, h = board.size
+    # the geom's centre: the chessboard's centre, half a thickness behind the face
+    c_b = np.array([w / 2, h / 2, board.thickness_mm * 0.5e-3])
+    return t_w_b + R_w_b @ c_b, _quat(R_w_b @ _R_G_B.T)
+
+
+def board_model(
+    board: Board = Board(), R_w_b=None, t_w_b=None, *, path=None, joint_limits: bool = False
+) -> mujoco.MjModel:
+    """The shipped model (or the MJCF at ``path``) plus the ``board`` geom.
+
+    ``(R_w_b (3, 3), t_w_b (3,) [m])``: the board frame in the world (default: face
+    up on the table, 1 cm above it, centred on the paper's target). Loaded with
+    :func:`jaxservo.arm.load_mj_model`'s options (joint limits off by default).
+    The board is in geom group 1 (seen by both cameras), without contacts."""
+    if R_w_b is None:
+        R_w_b = np.diag([1.0, -1.0, -1.0])  # face up: z into the board is world -z
+    if t_w_b is None:
+        w, h = board.size
+        t_w_b = np.array([0.45 - w / 2, 0.1 + h / 2, 0.01])
+    spec = mujoco.MjSpec.from_file(str(path or model_path()))
+    img = board.image()
+    rgb = np.repeat(img[:, :, None], 3, axis=2)
+    tex = spec.add_texture()
+    tex.name = "charuco"
+    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
+    tex.width, tex.height, tex.nchannel = img.shape[1], img.shape[0], 3
+    tex.data = rgb.tobytes()
+    mat = spec.add_material()
+    mat.name = "charuco"
+    mat.specular, mat.shininess, mat.reflectance = 0.0, 0.0, 0.0
+    mat.texrepeat = [1.0, 1.0]
+    mat.texuniform = False
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "charuco"
+    pos, quat = _geom_pose(board, R_w_b, t_w_b)
+    pad = board.margin_squares * board.square_mm * 1e-3
+    w, h = board.size
+    geom = spec.worldbody.add_geom()
+    geom.name = BOARD_GEOM
+    geom.type = mujoco.mjtGeom.mjGEOM_BOX
+    geom.size = [w / 2 + pad, h / 2 + pad, board.thickness_mm * 0.5e-3]
+    geom.pos, geom.quat = pos, quat
+    geom.material = "charuco"
+    geom.group = 1
+    geom.contype = geom.conaffinity = 0
+    m = spec.compile()
+    ref = load_mj_model(path, joint_limits=joint_limits)
+    m.opt.disableflags = ref.opt.disableflags
+    return m
+
+
+def set_board_pose(m: mujoco.MjModel, board: Board, R_w_b, t_w_b) -> None:
+    """Move the ``board`` geom of ``m`` (in place) so the board frame is at
+    ``(R_w_b (3, 3), t_w_b (3,) [m])`` in the world."""
+    g = m.geom(BOARD_GEOM).id
+    m.geom_pos[g], m.geom_quat[g] = _geom_pose(board, R_w_b, t_w_b)
+
+
+def board_pose(m: mujoco.MjModel, board: Board) -> tuple[np.ndarray, np.ndarray]:
+    """The board frame's pose ``(R_w_b, t_w_b)`` in the world of ``m``."""
+    g = m.geom(BOARD_GEOM).id
+    R_w_g = np.zeros(9)
+    mujoco.mju_quat2Mat(R_w_g, m.geom_quat[g])
+    R_w_b = R_w_g.reshape(3, 3) @ _R_G_B
+    w, h = board.size
+    c_b = np.array([w / 2, h / 2, board.thickness_mm * 0.5e-3])
+    return R_w_b, m.geom_pos[g] - R_w_b @ c_b
