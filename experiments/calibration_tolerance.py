@@ -138,7 +138,7 @@ def main() -> None:
                 flush=True,
             )
         print(
-            f"  tolerated (>= {100 * TARGET:.0f} % converge): {res['tolerated']}; first below: {res['first_below']}"
+            f"  tolerated (>= {100 * TARGET:.0f} % success): {res['tolerated']}; first below: {res['first_below']}"
         )
     doc = {
         "what": "servo success against each calibration error alone (camera backend, the paper's scenario)",

@@ -26,6 +26,7 @@ import math
 import time
 from collections.abc import Callable
 
+import cv2
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -33,16 +34,18 @@ import numpy as np
 
 from jaxservo.arm import load_mj_model
 from jaxservo.arm_c import c_camera_jacobian, c_frame_physics
-from jaxservo.camera import project, rotation_mujoco_to_camera
+from jaxservo.camera import Camera, denormalize, project, rotation_mujoco_to_camera, undistort_pixels
 from jaxservo.config import ConfigError, Seed, require
 from jaxservo.depth import two_triplet_depths
 from jaxservo.detect import Detection, DetectorConfig, detect_square
+from jaxservo.distortion import LensConfig
 from jaxservo.geometry import square
 from jaxservo.joint_control import PIGains, pi_init
 from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT
 from jaxservo.render import Renderer
 from jaxservo.sampling import sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, run_scenario
+from jaxservo.sensor import SensorModel, apply_sensor
 from jaxservo.sim_arm import arm_vision_step
 from jaxservo.stats import error_summary
 from jaxservo.transforms import Pose, world_to_camera
@@ -53,6 +56,51 @@ from jaxservo.vision_law import settling, vision_init
 _FLIP = np.diag([1.0, -1.0, -1.0])
 #: Standard deviation of the rounding error per coordinate (uniform on +-0.5 px).
 ROUNDING_RMS_PX = math.sqrt(1.0 / 12.0)
+
+
+# --------------------------------------------------------------------------- through a lens
+
+
+class LensDetector:
+    """:func:`jaxservo.detect_square` for a camera with a lens: the image is
+    undistorted with the camera's own model (``cv2.initUndistortRectifyMap``,
+    the same ``K``), the square detected there (its sides are straight only
+    there), and its vertices mapped back through the lens to pixels of the
+    distorted image, which the controller undistorts again. For a pinhole
+    camera it is :func:`jaxservo.detect_square` itself."""
+
+    def __init__(self, camera: Camera, cfg: DetectorConfig):
+        self.camera, self.cfg = camera, cfg
+        self._maps = None
+        if camera.distortion is not None:
+            K = np.asarray(camera.K, np.float64)
+            dist = np.asarray(camera.dist_coeffs, np.float64)
+            size = (camera.width, camera.height)
+            self._maps = cv2.initUndistortRectifyMap(K, dist, None, K, size, cv2.CV_32FC1)
+            self._pinhole = dataclasses.replace(camera, distortion=None)
+
+    def __call__(self, image: np.ndarray, reference: np.ndarray | None = None) -> Detection:
+        if self._maps is None:
+            return detect_square(image, self.cfg, reference=reference)
+        flat = cv2.remap(image, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if reference is not None:  # to pixels of the undistorted image
+            xy, _ = undistort_pixels(self.camera, jnp.asarray(reference, jnp.float64))
+            reference = np.asarray(denormalize(self._pinhole, xy))
+        det = detect_square(flat, self.cfg, reference=reference)
+        if not det.ok:
+            return det
+        xy = (det.uv - np.asarray([self.camera.cx, self.camera.cy])) / np.asarray(
+            [self.camera.fx, self.camera.fy]
+        )
+        return det._replace(uv=np.asarray(denormalize(self.camera, jnp.asarray(xy))))
+
+
+def _motion_px_per_s(uv_now: np.ndarray, uv_before: np.ndarray | None, dt: float) -> np.ndarray | None:
+    """The image velocity (2,) [px/s] over the exposure: the mean motion of the
+    exact vertices (4, 2) since the previous frame."""
+    if uv_before is None:
+        return None
+    return np.mean(uv_now - uv_before, axis=0) / dt
 
 
 # --------------------------------------------------------------------------- depth experiment
@@ -72,6 +120,11 @@ class VisionDepthConfig:
       detector: the vertex detector's settings.
       supersample: render at this many times the resolution and average
         (:class:`jaxservo.render.Renderer`); 1: the renderer's 4x multisampling alone.
+      lens: the camera's lens (null: the MJCF's pinhole): rendered through it
+        (:class:`jaxservo.render.Renderer`), detected through it
+        (:class:`LensDetector`) and modelled by the depth solver.
+      sensor: the sensor applied to every rendered image (:class:`jaxservo.SensorModel`;
+        the default is ideal), its noise seeded per image.
       seed: PRNG seed of the poses.
     """
 
@@ -81,10 +134,15 @@ class VisionDepthConfig:
     centre_fraction: float = 0.6
     detector: DetectorConfig = DetectorConfig()
     supersample: int = 2
+    lens: LensConfig | None = None
+    sensor: SensorModel = SensorModel()
     seed: Seed = 0
 
     def check(self, prefix: str = "") -> None:
         p = prefix
+        if self.lens is not None:
+            self.lens.check(p + "lens.")
+        self.sensor.check(p + "sensor.")
         require(len(self.depth_ranges) > 0, p + "depth_ranges", "at least one range", self.depth_ranges)
         for i, (lo, hi) in enumerate(self.depth_ranges):
             require(0.1 <= lo <= hi <= 1.5, f"{p}depth_ranges[{i}]", "0.1 <= min <= max <= 1.5 m", [lo, hi])
@@ -167,6 +225,9 @@ def run_vision_depth(
     rendered image. Returns a dict of numbers per depth range.
     """
     cam = arm.camera
+    if cfg.lens is not None:
+        cam = dataclasses.replace(cam, distortion=cfg.lens.distortion(jnp.float64))
+    detect = LensDetector(cam, cfg.detector)
     face = square(0.02)
     p_o = np.asarray(face.vertices(), np.float64)
     R_w_o, t_w_o = np.asarray(arm.R_w_o[0], np.float64), np.asarray(arm.t_w_o[0], np.float64)
@@ -184,7 +245,8 @@ def run_vision_depth(
         for i in range(len(p_c)):
             R_w_c = R_w_o @ R_c_o[i].T
             image = renderer.render_at(R_w_c, t_w_o - R_w_c @ t_c_o[i])
-            det = detect_square(image, cfg.detector)
+            image = apply_sensor(image, cfg.sensor, frame=e * len(p_c) + i)
+            det = detect(image)
             ok[i] = det.ok
             if det.ok:
                 det_uv[i] = det.uv
@@ -289,6 +351,9 @@ class VisionServoConfig:
         image loop measures by detection.
       detector: the vertex detector's settings.
       supersample: as :class:`VisionDepthConfig`'s.
+      sensor: the sensor applied to every rendered frame (:class:`jaxservo.SensorModel`),
+        its noise seeded per frame, its motion blur from the image's motion
+        since the previous frame. The lens is ``scenario.lens``.
       compare_mjx: also run the scenario's batched MJX rollout and compare.
       strip_frames: camera frames in the image strip (``strip.png``).
       video: write ``camera.mp4`` (every frame, detected and desired vertices drawn).
@@ -298,6 +363,7 @@ class VisionServoConfig:
     scenario: RunConfig = RunConfig(compare_rules=False)
     detector: DetectorConfig = DetectorConfig()
     supersample: int = 2
+    sensor: SensorModel = SensorModel()
     compare_mjx: bool = True
     strip_frames: int = 8
     video: bool = True
@@ -314,6 +380,7 @@ class VisionServoConfig:
         )
         require(self.scenario.dtype == "float64", p + "scenario.dtype", "float64", self.scenario.dtype)
         self.detector.check(p + "detector.")
+        self.sensor.check(p + "sensor.")
         require(self.supersample in (1, 2, 3, 4), p + "supersample", "1, 2, 3 or 4", self.supersample)
         require(1 <= self.strip_frames <= 32, p + "strip_frames", "1 to 32 frames", self.strip_frames)
         require(0.1 <= self.video_scale <= 1.0, p + "video_scale", "a scale in [0.1, 1]", self.video_scale)
@@ -365,11 +432,18 @@ def servo_from_images(
         mujoco.mj_comPos(m, d)
         return np.asarray(world_to_camera(_c_camera_pose(d, eye), jnp.asarray(p_w)))
 
+    detect = LensDetector(episode.camera_model, cfg.detector)
+    sensed = [0]  # frames through the sensor so far (each its own noise)
+
+    def sense(image, motion=None):
+        sensed[0] += 1
+        return apply_sensor(image, cfg.sensor, frame=sensed[0] - 1, motion_px_per_s=motion)
+
     def view(q, reference):
         d.qpos[:] = q
         p_c = true_points()
-        image = renderer.render(d.qpos)
-        return image, detect_square(image, cfg.detector, reference=reference), p_c
+        image = sense(renderer.render(d.qpos))
+        return image, detect(image, reference=reference), p_c
 
     q_star = np.asarray(sc.q_star, np.float64)
     image, det_star, _ = view(q_star, np.asarray(episode.uv_star))
@@ -395,14 +469,17 @@ def servo_from_images(
     cam = arm.camera
     hist = {k: [] for k in ("t", "uv", "uv_exact", "detected", "q", "v_c", "z_est", "z_true")}
     uv_prev = det.uv
+    uv_exact_prev = None
     t0 = time.perf_counter()
     timing = {"render": 0.0, "detect": 0.0, "control": 0.0, "physics": 0.0}
     for k in range(frames):
         p_c = true_points()
+        uv_exact = np.asarray(project(cam, jnp.asarray(p_c)))
         ta = time.perf_counter()
-        image = renderer.render(d.qpos)
+        image = sense(renderer.render(d.qpos), _motion_px_per_s(uv_exact, uv_exact_prev, frame_dt))
+        uv_exact_prev = uv_exact
         tb = time.perf_counter()
-        det = detect_square(image, cfg.detector, reference=uv_prev)
+        det = detect(image, reference=uv_prev)
         tc = time.perf_counter()
         if det.ok:
             J_c = c_camera_jacobian(m, d, arm.flange_site, arm.flange_body, R_f_c, t_f_c)
@@ -417,7 +494,7 @@ def servo_from_images(
         for name, v in (
             ("t", k * frame_dt),
             ("uv", det.uv),
-            ("uv_exact", np.asarray(project(cam, jnp.asarray(p_c)))),
+            ("uv_exact", uv_exact),
             ("detected", det.ok),
             ("q", d.qpos.copy()),
             ("v_c", v_c),

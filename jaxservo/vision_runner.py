@@ -48,7 +48,8 @@ def run_depth_job(
             text = f"range {e + 1}: " + ("detected" if det.ok else f"FAILED: {det.reason}")
             examples.append(plots.camera_overlay(image, det.uv if det.ok else None, uv_true, text))
 
-    with Renderer(m, supersample=cfg.supersample) as r:
+    lens = None if cfg.lens is None else cfg.lens.distortion()
+    with Renderer(m, supersample=cfg.supersample, lens=lens) as r:
         res = run_vision_depth(cfg, r, arm, progress, keep)
     text = format_vision_depth(res)
     io.atomic_write_text(out / "tables.txt", text + "\n")
@@ -81,7 +82,8 @@ def run_servo_job(
         if k in picks:
             tiles.append(bgr)
 
-    with Renderer(m, supersample=cfg.supersample) as r:
+    lens = None if cfg.scenario.lens is None else cfg.scenario.lens.distortion()
+    with Renderer(m, supersample=cfg.supersample, lens=lens) as r:
         if cfg.video:
             size = (round(r.width * cfg.video_scale), round(r.height * cfg.video_scale))
             with plots.VideoSink(out / "camera.mp4", 1.0 / frame_dt, size) as video:

@@ -132,3 +132,53 @@ def test_distorted_corners_match_the_projection(scene):
     # The check has power: the pinhole's projection, or k1 10 % off, misses.
     assert np.abs(np.asarray(wrong_pinhole)).max() > 4 * LENS_TOL
     assert np.abs(np.asarray(wrong_k1)).max() > LENS_TOL
+
+
+#: Vertex error of the image path through the lens and a real sensor (sigma 1 px
+#: blur, photon and read noise, gamma 2.2, JPEG 90) [px]: measured 0.03-0.04 px
+#: rms per coordinate, 0.10 px at most, on 30 poses.
+REAL_RMS_TOL = 0.1
+REAL_MAX_TOL = 0.3
+
+
+def test_depth_experiment_through_the_lens_and_a_sensor(scene):
+    """run_vision_depth with the lens rendered and detected through
+    (LensDetector) and a noisy sensor: every square found, vertices on the
+    projection through the lens, depths better than the rounding model's; the
+    plain detector on the same distorted images is measurably worse."""
+    from jaxservo.distortion import LensConfig
+    from jaxservo.sensor import SensorModel
+    from jaxservo.vision import LensDetector, run_vision_depth
+
+    m, arm, r = scene
+    lens = LensConfig(k1=-0.25, k2=0.12, p1=8e-4, p2=-5e-4)
+    sensor = SensorModel(exposure=0.9, blur_sigma_px=1.0, full_well_e=5000.0, read_noise_e=10.0, gamma=2.2)
+    det_cfg = detect.DetectorConfig(gamma=2.2)
+    cfg = VisionDepthConfig(poses_per_range=3, supersample=2, lens=lens, sensor=sensor, detector=det_cfg)
+    res = run_vision_depth(cfg, r, arm)
+    for ex in res["experiments"]:
+        assert ex["detected"] == ex["poses"] == 3, ex["failures"]
+        px = ex["pixel_error"]["detection"]
+        assert px["rms_per_coordinate_px"] < REAL_RMS_TOL and px["vertex_error_px"]["max"] < REAL_MAX_TOL, px
+        assert ex["depth"]["detected"]["depth_error"]["rms"] < ex["depth"]["rounded"]["depth_error"]["rms"]
+    # Without undistorting first, the straight-line fit meets bent sides.
+    cam = js.Camera(arm.camera.fx, arm.camera.fy, arm.camera.cx, arm.camera.cy, 1280, 1024, lens.distortion())
+    linear = detect.DetectorConfig()  # the images below are noise-free and linear
+    through, plain = (
+        LensDetector(cam, linear),
+        LensDetector(js.Camera(cam.fx, cam.fy, cam.cx, cam.cy), linear),
+    )
+    p_o = np.asarray(js.square(0.02).vertices())
+    errs = {"through": [], "plain": []}
+    for R_c_o, t_c_o in _poses(arm, 2):
+        image = _render(r, arm, R_c_o, t_c_o)  # noise-free: the lens's effect alone
+        uv = np.asarray(project(cam, jnp.asarray(p_o @ R_c_o.T + t_c_o)))
+        for name, d in (("through", through), ("plain", plain)):
+            got = d(image)
+            assert got.ok, got.reason
+            errs[name].append(np.linalg.norm(got.uv - uv, axis=1))
+    e = {k: np.concatenate(v) for k, v in errs.items()}
+    print({k: (float(np.median(v)), float(v.max())) for k, v in e.items()})
+    assert e["through"].max() < LENS_TOL
+    # measured: median 0.008 px through the lens model, 0.055 px without (7x)
+    assert np.median(e["plain"]) > 3 * np.median(e["through"])
