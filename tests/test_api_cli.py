@@ -95,7 +95,9 @@ CONFIG_CLASSES = {
     "sensitivity": StudyConfig,
     "tune": TuneConfig,
     "vision_depth": VisionDepthConfig,
+    "vision_depth_real": VisionDepthConfig,
     "vision_servo": VisionServoConfig,
+    "vision_servo_real": VisionServoConfig,
 }
 
 

@@ -46,7 +46,7 @@ CORRUPTIONS = 400
 def _command(name: str) -> list[str]:
     stem = name.removesuffix(".yaml")
     if stem.startswith("vision_"):
-        return ["vision", stem.removeprefix("vision_")]
+        return ["vision", stem.removeprefix("vision_").split("_")[0]]  # vision_servo_real: servo
     return {
         "calibrate": ["calibrate"],
         "compare_opencv": ["compare-opencv"],
