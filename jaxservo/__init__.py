@@ -121,7 +121,7 @@ from jaxservo.render import (
 from jaxservo.runtime import configure_jax
 from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
-from jaxservo.scene import Board, board_model, board_pose, set_board_pose
+from jaxservo.scene import Board, board_model, board_pose, marker_target_model, marker_texture, set_board_pose
 from jaxservo.sensor import SensorModel, apply_sensor
 from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
 from jaxservo.sim_arm import rollout as rollout_arm
@@ -140,7 +140,14 @@ from jaxservo.synthetic import square_image
 from jaxservo.transforms import Pose, se3_exp, so3_exp, so3_log, transform_points, world_to_camera
 from jaxservo.tune import LossConfig, TuneConfig, episode_loss, loss_and_grad
 from jaxservo.tune_runner import TuneError, load_tune, run_tune
-from jaxservo.vision import VisionDepthConfig, VisionServoConfig, run_vision_depth, servo_from_images
+from jaxservo.vision import (
+    LensDetector,
+    MarkerTargetConfig,
+    VisionDepthConfig,
+    VisionServoConfig,
+    run_vision_depth,
+    servo_from_images,
+)
 from jaxservo.vision_law import UNIT_CAMERA, VisionSettings
 
 __version__ = "0.1.0"
@@ -176,8 +183,10 @@ __all__ = [
     "INTERACTION_FORMS",
     "LEGACY_RULES",
     "LensConfig",
+    "LensDetector",
     "LossConfig",
     "MarkerDetection",
+    "MarkerTargetConfig",
     "PIGains",
     "PIState",
     "Pose",
@@ -253,6 +262,8 @@ __all__ = [
     "marker_face",
     "marker_image",
     "marker_points",
+    "marker_target_model",
+    "marker_texture",
     "mujoco_camera",
     "mujoco_to_camera",
     "newton_triplet",

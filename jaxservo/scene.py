@@ -1,4 +1,5 @@
-"""The shipped scene with a ChArUco calibration board (issue 18, calibration).
+"""The shipped scene with a ChArUco calibration board, or with a fiducial
+marker as the target (issue 18).
 
 :func:`board_model` loads the shipped MJCF (:func:`jaxservo.arm.model_path`)
 as an ``mujoco.MjSpec``, adds a ChArUco board (a chessboard whose white squares
@@ -13,6 +14,17 @@ x along the rows, y down the columns of the printed image, z into the board
 The board's pose ``(R_w_b, t_w_b)`` is set at build time or later with
 :func:`set_board_pose` on a model (before a :class:`jaxservo.render.Renderer`
 copies it). Units: metres.
+
+:func:`marker_target_model` instead prints an ArUco / AprilTag marker
+(:mod:`jaxservo.fiducial`) on the target: the 2 cm ``square`` geom gets the
+marker as its texture (its outer black border is the square's outline, so the
+target frame, the vertices and :func:`jaxservo.square` ``(0.02)`` are
+unchanged), the white ``marker`` dot is removed and the white plate around it
+is the marker's quiet zone. The print is turned so that OpenCV's corner c0 (the
+printed top-left) is vertex 1, c3 vertex 2 and c1 vertex 3
+(:data:`jaxservo.fiducial.OPENCV_TO_LABEL`): ``x`` of the target frame runs
+down the print, ``y`` to its right (tests/test_marker_scene.py checks it on
+rendered images).
 """
 
 from __future__ import annotations
@@ -22,6 +34,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from jaxservo import fiducial
 from jaxservo.arm import load_mj_model, model_path
 from jaxservo.config import require
 
@@ -191,3 +204,76 @@ def board_pose(m: mujoco.MjModel, board: Board) -> tuple[np.ndarray, np.ndarray]
     w, h = board.size
     c_b = np.array([w / 2, h / 2, board.thickness_mm * 0.5e-3])
     return R_w_b, m.geom_pos[g] - R_w_b @ c_b
+
+
+# ----------------------------------------------------------------------------- marker target
+
+#: Geom names of the shipped target: the 2 cm square and its white label dot.
+SQUARE_GEOM = "square"
+MARKER_DOT_GEOM = "marker"
+
+
+def marker_texture(dictionary: str, marker_id: int, *, border_bits: int = 1, texels_per_cell: int = 16):
+    """The marker as the ``square`` geom's texture, ``(P, P)`` uint8 (0 black, 255
+    white), ``P = texels_per_cell * fiducial.marker_cells(dictionary, border_bits)``,
+    without a quiet zone (the plate is).
+
+    MuJoCo puts the texture on the box's +z face with its columns along the
+    geom's +x and its row 0 at the face's +y edge. The print's rows must run
+    along the target's +x (c0 -> c3) and its columns along +y (c0 -> c1), so the
+    print is turned a quarter turn counter-clockwise: ``texture[r, c] =
+    print[c, P - 1 - r]``."""
+    n = fiducial.marker_cells(dictionary, border_bits)
+    if isinstance(texels_per_cell, bool) or not isinstance(texels_per_cell, int | np.integer):
+        raise ValueError(f"marker_texture: texels_per_cell must be an integer, got {texels_per_cell!r}")
+    if not 1 <= texels_per_cell <= 128:
+        raise ValueError(f"marker_texture: texels_per_cell must be in [1, 128], got {texels_per_cell!r}")
+    printed = fiducial.marker_image(dictionary, marker_id, int(texels_per_cell) * n, border_bits)
+    return np.ascontiguousarray(np.rot90(printed))
+
+
+def marker_target_model(
+    dictionary: str = "DICT_APRILTAG_36h11",
+    marker_id: int = 0,
+    *,
+    border_bits: int = 1,
+    texels_per_cell: int = 16,
+    path=None,
+    joint_limits: bool = False,
+    timestep: float | None = None,
+) -> mujoco.MjModel:
+    """The shipped model (or the MJCF at ``path``, which must have the ``square``
+    and ``marker`` geoms) with the marker ``marker_id`` of ``dictionary`` printed
+    on the square (module docstring; :func:`marker_texture`) and the ``marker``
+    dot removed. Bodies, joints, cameras and the target site are unchanged, so
+    :func:`jaxservo.make_arm` of it is that of the shipped model. Loaded with
+    :func:`jaxservo.arm.load_mj_model`'s options."""
+    img = marker_texture(dictionary, marker_id, border_bits=border_bits, texels_per_cell=texels_per_cell)
+    spec = mujoco.MjSpec.from_file(str(path or model_path()))
+    sq = spec.geom(SQUARE_GEOM)
+    if sq is None or sq.type != mujoco.mjtGeom.mjGEOM_BOX or abs(sq.size[0] - sq.size[1]) > 1e-12:
+        raise ValueError(f"marker_target_model: the model has no square box geom {SQUARE_GEOM!r}")
+    rgb = np.repeat(img[:, :, None], 3, axis=2)
+    tex = spec.add_texture()
+    tex.name = "fiducial"
+    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
+    tex.width, tex.height, tex.nchannel = img.shape[1], img.shape[0], 3
+    tex.data = rgb.tobytes()
+    mat = spec.add_material()
+    mat.name = "fiducial"
+    plate = spec.material("plate")
+    # the white cells as white as the plate around them
+    mat.rgba = plate.rgba if plate is not None else [1.0, 1.0, 1.0, 1.0]
+    mat.specular, mat.shininess, mat.reflectance = 0.0, 0.0, 0.0
+    mat.texrepeat = [1.0, 1.0]
+    mat.texuniform = False
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "fiducial"
+    sq.material = "fiducial"
+    dot = spec.geom(MARKER_DOT_GEOM)
+    if dot is not None:
+        spec.delete(dot)
+    m = spec.compile()
+    ref = load_mj_model(path, joint_limits=joint_limits, timestep=timestep)
+    m.opt.disableflags = ref.opt.disableflags
+    m.opt.timestep = ref.opt.timestep
+    return m

@@ -14,6 +14,13 @@ rendered images, and a closed-loop episode driven by them.
   The desired image is taught from a rendered image at the desired pose, as a
   real robot would be taught.
 
+The target is the MJCF's 2 cm black square (``target_kind: square``, found by
+:func:`jaxservo.detect_square`) or an ArUco / AprilTag marker of the same 2 cm
+printed on it (``target_kind: marker``, :class:`MarkerTargetConfig`: the model
+of :func:`jaxservo.scene.marker_target_model`, found by
+:func:`jaxservo.fiducial.detect_markers`, :func:`detect_marker_target`); both
+give vertices 1-4 of :func:`jaxservo.square` ``(0.02)`` in the same target frame.
+
 Rendering and detection are NumPy / OpenGL, not JAX: these functions are the
 reference against which the batched, jit-compiled studies are checked, not a
 part of them.
@@ -25,6 +32,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from typing import Literal
 
 import cv2
 import jax
@@ -32,6 +40,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from jaxservo import fiducial
 from jaxservo.arm import load_mj_model
 from jaxservo.arm_c import c_camera_jacobian, c_frame_physics
 from jaxservo.camera import Camera, denormalize, project, rotation_mujoco_to_camera, undistort_pixels
@@ -45,6 +54,7 @@ from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT
 from jaxservo.render import Renderer
 from jaxservo.sampling import sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, run_scenario
+from jaxservo.scene import marker_target_model
 from jaxservo.sensor import SensorModel, apply_sensor
 from jaxservo.sim_arm import arm_vision_step
 from jaxservo.stats import error_summary
@@ -62,15 +72,29 @@ ROUNDING_RMS_PX = math.sqrt(1.0 / 12.0)
 
 
 class LensDetector:
-    """:func:`jaxservo.detect_square` for a camera with a lens: the image is
-    undistorted with the camera's own model (``cv2.initUndistortRectifyMap``,
-    the same ``K``), the square detected there (its sides are straight only
-    there), and its vertices mapped back through the lens to pixels of the
-    distorted image, which the controller undistorts again. For a pinhole
-    camera it is :func:`jaxservo.detect_square` itself."""
+    """:func:`jaxservo.detect_square` (or the detector ``detect``) for a camera
+    with a lens: the image is undistorted with the camera's own model
+    (``cv2.initUndistortRectifyMap``, the same ``K``), the square detected there
+    (its sides are straight only there), and its vertices mapped back through
+    the lens to pixels of the distorted image, which the controller undistorts
+    again. For a pinhole camera it is the detector itself.
 
-    def __init__(self, camera: Camera, cfg: DetectorConfig):
+    ``detect(image, reference=None) -> Detection``: the detector (default
+    :func:`jaxservo.detect_square` with ``cfg``), e.g. :func:`detect_marker_target`
+    with its config bound."""
+
+    def __init__(
+        self,
+        camera: Camera,
+        cfg: DetectorConfig,
+        detect: Callable[..., Detection] | None = None,
+    ):
         self.camera, self.cfg = camera, cfg
+        self._detect = (
+            detect
+            if detect is not None
+            else (lambda im, reference=None: detect_square(im, cfg, reference=reference))
+        )
         self._maps = None
         if camera.distortion is not None:
             K = np.asarray(camera.K, np.float64)
@@ -81,18 +105,111 @@ class LensDetector:
 
     def __call__(self, image: np.ndarray, reference: np.ndarray | None = None) -> Detection:
         if self._maps is None:
-            return detect_square(image, self.cfg, reference=reference)
+            return self._detect(image, reference=reference)
         flat = cv2.remap(image, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if reference is not None:  # to pixels of the undistorted image
             xy, _ = undistort_pixels(self.camera, jnp.asarray(reference, jnp.float64))
             reference = np.asarray(denormalize(self._pinhole, xy))
-        det = detect_square(flat, self.cfg, reference=reference)
+        det = self._detect(flat, reference=reference)
         if not det.ok:
             return det
         xy = (det.uv - np.asarray([self.camera.cx, self.camera.cy])) / np.asarray(
             [self.camera.fx, self.camera.fy]
         )
         return det._replace(uv=np.asarray(denormalize(self.camera, jnp.asarray(xy))))
+
+
+# --------------------------------------------------------------------------- the target
+
+
+#: The targets the vision jobs can render and detect.
+TargetKind = Literal["square", "marker"]
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkerTargetConfig:
+    """The fiducial marker printed on the target when ``target_kind`` is
+    ``marker`` (:func:`jaxservo.scene.marker_target_model`): its outer black
+    border is the 2 cm square.
+
+    Attributes:
+      id: the marker's ID in ``detector.dictionary``; only this one is the target.
+      texels_per_cell: texture texels per cell of the marker's pattern.
+      detector: the marker detector's settings (:class:`jaxservo.fiducial.FiducialConfig`);
+        its ``dictionary`` and ``border_bits`` are those of the printed marker too.
+    """
+
+    id: int = 0
+    texels_per_cell: int = 16
+    detector: fiducial.FiducialConfig = fiducial.FiducialConfig()
+
+    def check(self, prefix: str = "") -> None:
+        p = prefix
+        self.detector.check(p + "detector.")
+        n = int(fiducial.dictionary(self.detector.dictionary).bytesList.shape[0])
+        require(
+            not isinstance(self.id, bool) and isinstance(self.id, int) and 0 <= self.id < n,
+            p + "id",
+            f"an integer in [0, {n}) (the IDs of {self.detector.dictionary})",
+            self.id,
+        )
+        require(
+            not isinstance(self.texels_per_cell, bool)
+            and isinstance(self.texels_per_cell, int)
+            and 1 <= self.texels_per_cell <= 64,
+            p + "texels_per_cell",
+            "an integer in [1, 64]",
+            self.texels_per_cell,
+        )
+
+
+def detect_marker_target(
+    image: np.ndarray, cfg: MarkerTargetConfig = MarkerTargetConfig(), *, reference: np.ndarray | None = None
+) -> Detection:
+    """The marker ``cfg.id`` found by :func:`jaxservo.fiducial.detect_markers` as a
+    :class:`jaxservo.detect.Detection`: its refined corners in label order (the
+    marker's pattern labels them: ``reference`` is not needed and not used), or
+    ``ok = False``, NaN ``uv`` and a ``reason`` when the marker is not found,
+    found more than once or not refined."""
+    del reference  # the ID and the pattern fix the labels
+    found = [d for d in fiducial.detect_markers(image, cfg.detector) if d.id == cfg.id]
+    if len(found) != 1:
+        what = "not found" if not found else f"found {len(found)} times"
+        return Detection(
+            False, np.full((4, 2), np.nan), f"marker {cfg.id} of {cfg.detector.dictionary} {what}"
+        )
+    d = found[0]
+    if not d.ok:
+        return Detection(False, np.full((4, 2), np.nan), f"marker {cfg.id}: {d.reason}")
+    return Detection(True, np.asarray(d.uv, np.float64), "", "marker", np.asarray(d.line_rms_px), d.contrast)
+
+
+def target_detector(camera: Camera, target_kind: str, detector: DetectorConfig, marker: MarkerTargetConfig):
+    """The :class:`LensDetector` of a vision job's target on ``camera``."""
+    if target_kind == "marker":
+        return LensDetector(camera, detector, lambda im, reference=None: detect_marker_target(im, marker))
+    return LensDetector(camera, detector)
+
+
+def target_model(
+    target_kind: str,
+    marker: MarkerTargetConfig = MarkerTargetConfig(),
+    *,
+    joint_limits: bool = False,
+    timestep: float | None = None,
+) -> mujoco.MjModel:
+    """The model a vision job renders: the shipped MJCF (``square``) or
+    :func:`jaxservo.scene.marker_target_model` of ``marker`` (``marker``)."""
+    if target_kind == "marker":
+        return marker_target_model(
+            marker.detector.dictionary,
+            marker.id,
+            border_bits=marker.detector.border_bits,
+            texels_per_cell=marker.texels_per_cell,
+            joint_limits=joint_limits,
+            timestep=timestep,
+        )
+    return load_mj_model(joint_limits=joint_limits, timestep=timestep)
 
 
 def _motion_px_per_s(uv_now: np.ndarray, uv_before: np.ndarray | None, dt: float) -> np.ndarray | None:
@@ -126,6 +243,9 @@ class VisionDepthConfig:
       sensor: the sensor applied to every rendered image (:class:`jaxservo.SensorModel`;
         the default is ideal), its noise seeded per image.
       seed: PRNG seed of the poses.
+      target_kind: ``square`` (the MJCF's, found by ``detector``) or ``marker``
+        (the fiducial ``marker`` printed on it, found by its own detector).
+      marker: the marker (:class:`MarkerTargetConfig`), used when ``target_kind`` is ``marker``.
     """
 
     depth_ranges: tuple[tuple[float, float], ...] = PAPER_DEPTH_RANGES
@@ -137,9 +257,12 @@ class VisionDepthConfig:
     lens: LensConfig | None = None
     sensor: SensorModel = SensorModel()
     seed: Seed = 0
+    target_kind: TargetKind = "square"
+    marker: MarkerTargetConfig = MarkerTargetConfig()
 
     def check(self, prefix: str = "") -> None:
         p = prefix
+        _check_target(self, p)
         if self.lens is not None:
             self.lens.check(p + "lens.")
         self.sensor.check(p + "sensor.")
@@ -161,6 +284,11 @@ class VisionDepthConfig:
         )
         self.detector.check(p + "detector.")
         require(self.supersample in (1, 2, 3, 4), p + "supersample", "1, 2, 3 or 4", self.supersample)
+
+
+def _check_target(cfg, p: str) -> None:
+    require(cfg.target_kind in ("square", "marker"), p + "target_kind", "square or marker", cfg.target_kind)
+    cfg.marker.check(p + "marker.")
 
 
 def target_poses(cfg: VisionDepthConfig, arm, key, depth_range) -> tuple[np.ndarray, np.ndarray]:
@@ -221,13 +349,14 @@ def run_vision_depth(
     """The experiment of :class:`VisionDepthConfig` (see the module docstring).
 
     ``arm``: :func:`jaxservo.make_arm` of the renderer's model (its camera and
-    target pose). ``on_image(range, pose, image, detection, uv_true)`` sees every
+    target pose); the renderer's model must show ``cfg.target_kind``'s target
+    (:func:`target_model`). ``on_image(range, pose, image, detection, uv_true)`` sees every
     rendered image. Returns a dict of numbers per depth range.
     """
     cam = arm.camera
     if cfg.lens is not None:
         cam = dataclasses.replace(cam, distortion=cfg.lens.distortion(jnp.float64))
-    detect = LensDetector(cam, cfg.detector)
+    detect = target_detector(cam, cfg.target_kind, cfg.detector, cfg.marker)
     face = square(0.02)
     p_o = np.asarray(face.vertices(), np.float64)
     R_w_o, t_w_o = np.asarray(arm.R_w_o[0], np.float64), np.asarray(arm.t_w_o[0], np.float64)
@@ -358,6 +487,7 @@ class VisionServoConfig:
       strip_frames: camera frames in the image strip (``strip.png``).
       video: write ``camera.mp4`` (every frame, detected and desired vertices drawn).
       video_scale: the video's size relative to the camera image.
+      target_kind, marker: the target, as :class:`VisionDepthConfig`'s.
     """
 
     scenario: RunConfig = RunConfig(compare_rules=False)
@@ -368,14 +498,17 @@ class VisionServoConfig:
     strip_frames: int = 8
     video: bool = True
     video_scale: float = 0.5
+    target_kind: TargetKind = "square"
+    marker: MarkerTargetConfig = MarkerTargetConfig()
 
     def check(self, prefix: str = "") -> None:
         p = prefix
+        _check_target(self, p)
         self.scenario.check(p + "scenario.")
         require(
             self.scenario.target == "square",
             p + "scenario.target",
-            "square (the detector's target)",
+            "square (the face of the rendered target, square or marker)",
             self.scenario.target,
         )
         require(self.scenario.dtype == "float64", p + "scenario.dtype", "float64", self.scenario.dtype)
@@ -406,7 +539,8 @@ def servo_from_images(
 ) -> tuple[dict, dict]:
     """Run the episode of ``cfg.scenario`` with rendered, detected images.
 
-    ``renderer`` must render the model of the scenario (the shipped MJCF).
+    ``renderer`` must render the model of the scenario (the shipped MJCF, or
+    :func:`target_model` of ``cfg.target_kind``).
     ``on_frame(k, image, detection, uv_star)`` sees every camera frame.
     Returns ``(summary, history)``: the summary's numbers and per-frame NumPy
     arrays (``t``, ``uv`` detected, ``uv_exact`` projected truth, ``detected``,
@@ -432,7 +566,7 @@ def servo_from_images(
         mujoco.mj_comPos(m, d)
         return np.asarray(world_to_camera(_c_camera_pose(d, eye), jnp.asarray(p_w)))
 
-    detect = LensDetector(episode.camera_model, cfg.detector)
+    detect = target_detector(episode.camera_model, cfg.target_kind, cfg.detector, cfg.marker)
     sensed = [0]  # frames through the sensor so far (each its own noise)
 
     def sense(image, motion=None):
@@ -449,7 +583,9 @@ def servo_from_images(
     image, det_star, _ = view(q_star, np.asarray(episode.uv_star))
     if not det_star.ok:
         raise ConfigError(
-            "scenario.desired_depth", "a desired view in which the square is detected", det_star.reason
+            "scenario.desired_depth",
+            f"a desired view in which the {cfg.target_kind} is detected",
+            det_star.reason,
         )
     uv_star_projected = np.asarray(episode.uv_star)
     episode = episode._replace(uv_star=jnp.asarray(det_star.uv))
@@ -459,7 +595,9 @@ def servo_from_images(
     image, det, p_c = view(q0, None)
     if not det.ok:
         raise ConfigError(
-            "scenario.initial_offset", "an initial view in which the square is detected", det.reason
+            "scenario.initial_offset",
+            f"an initial view in which the {cfg.target_kind} is detected",
+            det.reason,
         )
     state = _Compiled.first(episode, settings.vision, jnp.asarray(det.uv), jnp.asarray(p_c[:, 2]))
     gains = PIGains(np.asarray(episode.pi.kp), np.asarray(episode.pi.ki))

@@ -7,6 +7,9 @@ and labelled, the projected truth crossed). ``servo`` writes ``config.yaml``,
 ``summary.json``, ``summary.txt``, ``history.npz``, ``strip.png`` (camera frames
 with the detected and desired vertices), ``camera.mp4`` (every frame) and
 ``images_vs_mjx.png``.
+
+Both render the config's target (``target_kind``): the shipped MJCF's square, or
+the fiducial marker printed on it (:func:`jaxservo.vision.target_model`).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 
 from jaxservo import config as cfgmod
 from jaxservo import io, plots
-from jaxservo.arm import load_mj_model, make_arm
+from jaxservo.arm import make_arm
 from jaxservo.render import Renderer
 from jaxservo.vision import (
     VisionDepthConfig,
@@ -28,6 +31,7 @@ from jaxservo.vision import (
     format_vision_depth,
     run_vision_depth,
     servo_from_images,
+    target_model,
 )
 
 
@@ -39,7 +43,7 @@ def run_depth_job(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     io.write_yaml(out / "config.yaml", cfgmod.to_dict(cfg))
-    m = load_mj_model()
+    m = target_model(cfg.target_kind, cfg.marker)
     arm = make_arm(m)
     examples = []
 
@@ -71,7 +75,9 @@ def run_servo_job(
     picks = set(np.linspace(0, frames - 1, cfg.strip_frames).round().astype(int).tolist())
     tiles = []
     video = None
-    m = load_mj_model(joint_limits=cfg.scenario.joint_limits, timestep=cfg.scenario.physics_dt)
+    m = target_model(
+        cfg.target_kind, cfg.marker, joint_limits=cfg.scenario.joint_limits, timestep=cfg.scenario.physics_dt
+    )
 
     def on_frame(k, image, det, uv_star):
         err = np.linalg.norm(det.uv - uv_star, axis=-1).max() if det.ok else float("nan")

@@ -97,6 +97,7 @@ CONFIG_CLASSES = {
     "vision_depth": VisionDepthConfig,
     "vision_depth_real": VisionDepthConfig,
     "vision_servo": VisionServoConfig,
+    "vision_servo_marker": VisionServoConfig,
     "vision_servo_real": VisionServoConfig,
 }
 
