@@ -143,6 +143,23 @@ def _geom_pose(board: Board, R_w_b, t_w_b) -> tuple[np.ndarray, np.ndarray]:
     return t_w_b + R_w_b @ c_b, _quat(R_w_b @ _R_G_B.T)
 
 
+def _grey_material(spec, name: str, img: np.ndarray):
+    """A matte material ``name`` textured once (no repeat) with the grey image
+    ``img`` (H, W) uint8, as a 2D RGB texture of the same name; returns the material."""
+    tex = spec.add_texture()
+    tex.name = name
+    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
+    tex.width, tex.height, tex.nchannel = img.shape[1], img.shape[0], 3
+    tex.data = np.repeat(img[:, :, None], 3, axis=2).tobytes()
+    mat = spec.add_material()
+    mat.name = name
+    mat.specular, mat.shininess, mat.reflectance = 0.0, 0.0, 0.0
+    mat.texrepeat = [1.0, 1.0]
+    mat.texuniform = False
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = name
+    return mat
+
+
 def board_model(
     board: Board = Board(), R_w_b=None, t_w_b=None, *, path=None, joint_limits: bool = False
 ) -> mujoco.MjModel:
@@ -159,18 +176,7 @@ def board_model(
         t_w_b = np.array([0.45 - w / 2, 0.1 + h / 2, 0.01])
     spec = mujoco.MjSpec.from_file(str(path or model_path()))
     img = board.image()
-    rgb = np.repeat(img[:, :, None], 3, axis=2)
-    tex = spec.add_texture()
-    tex.name = "charuco"
-    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
-    tex.width, tex.height, tex.nchannel = img.shape[1], img.shape[0], 3
-    tex.data = rgb.tobytes()
-    mat = spec.add_material()
-    mat.name = "charuco"
-    mat.specular, mat.shininess, mat.reflectance = 0.0, 0.0, 0.0
-    mat.texrepeat = [1.0, 1.0]
-    mat.texuniform = False
-    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "charuco"
+    _grey_material(spec, "charuco", img)
     pos, quat = _geom_pose(board, R_w_b, t_w_b)
     pad = board.margin_squares * board.square_mm * 1e-3
     w, h = board.size
@@ -253,21 +259,10 @@ def marker_target_model(
     sq = spec.geom(SQUARE_GEOM)
     if sq is None or sq.type != mujoco.mjtGeom.mjGEOM_BOX or abs(sq.size[0] - sq.size[1]) > 1e-12:
         raise ValueError(f"marker_target_model: the model has no square box geom {SQUARE_GEOM!r}")
-    rgb = np.repeat(img[:, :, None], 3, axis=2)
-    tex = spec.add_texture()
-    tex.name = "fiducial"
-    tex.type = mujoco.mjtTexture.mjTEXTURE_2D
-    tex.width, tex.height, tex.nchannel = img.shape[1], img.shape[0], 3
-    tex.data = rgb.tobytes()
-    mat = spec.add_material()
-    mat.name = "fiducial"
+    mat = _grey_material(spec, "fiducial", img)
     plate = spec.material("plate")
     # the white cells as white as the plate around them
     mat.rgba = plate.rgba if plate is not None else [1.0, 1.0, 1.0, 1.0]
-    mat.specular, mat.shininess, mat.reflectance = 0.0, 0.0, 0.0
-    mat.texrepeat = [1.0, 1.0]
-    mat.texuniform = False
-    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "fiducial"
     sq.material = "fiducial"
     dot = spec.geom(MARKER_DOT_GEOM)
     if dot is not None:
