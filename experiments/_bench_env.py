@@ -240,3 +240,23 @@ def error_quantiles(err, quantiles=("median", "p99", "worst")) -> dict[str, floa
     fin = fin[np.isfinite(fin)]
     stat = {"median": np.median, "p99": lambda x: np.quantile(x, 0.99), "worst": np.max}
     return {q: (float(stat[q](fin)) if len(fin) else None) for q in quantiles}
+
+
+def jit_and_time(fn: Callable, *args, repeats: int = 3) -> tuple[dict[str, Any], Any, float]:
+    """``jax.jit(fn)`` on ``args``: its :func:`compile_times` (cold and warm, each
+    from a fresh ``jax.jit``), the result of the last one, and its mean seconds
+    per call (:func:`time_call`)."""
+    import jax
+
+    made = []
+
+    def make():
+        # a new function object each time, so JAX's in-memory caches do not serve
+        # the second one: its compile is the persistent cache's (or a recompile)
+        made.append(jax.jit(lambda *a: fn(*a)))
+        return made[-1]
+
+    comp = compile_times(make, *args, repeats=repeats)
+    f = made[-1]
+    out = jax.block_until_ready(f(*args))
+    return comp, out, time_call(f, *args)

@@ -69,7 +69,7 @@ import cv2  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench_env import compile_times, environment, error_quantiles, jax_cache, time_call  # noqa: E402
+from _bench_env import environment, error_quantiles, jax_cache, jit_and_time  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -95,19 +95,9 @@ def bench_jax(P, uv, sizes, dtype):
     d = js.square(jnp.asarray(0.02, dtype)).distances()
     rows = []
     for n in sizes:
-        made = []
-
-        def make(made=made):
-            f = jax.jit(jax.vmap(lambda x: js.depth_from_triplet(cam, x, d)))
-            made.append(f)
-            return f
-
         reps = -(-n // len(uv))
         u = jnp.asarray(np.tile(uv, (reps, 1, 1))[:n], dtype)
-        comp = compile_times(make, u)
-        f = made[-1]
-        out = jax.block_until_ready(f(u))
-        t = time_call(f, u)
+        comp, out, t = jit_and_time(jax.vmap(lambda x: js.depth_from_triplet(cam, x, d)), u)
         rows.append(
             {
                 "batch": n,

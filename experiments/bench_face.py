@@ -58,7 +58,7 @@ import cv2  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench_env import compile_times, environment, error_quantiles, jax_cache, time_call  # noqa: E402
+from _bench_env import environment, error_quantiles, jax_cache, jit_and_time  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -98,19 +98,10 @@ def bench_jax(P, uv, sizes, method, dtype):
     face = js.square(jnp.asarray(SIDE, dtype))
     rows, out = [], None
     for n in sizes:
-        made = []
-
-        def make(made=made, method=method):
-            f = jax.jit(jax.vmap(lambda x: js.depth_from_face(cam, x, face, method=method)))
-            made.append(f)
-            return f
-
         reps = -(-n // len(uv))
         u = jnp.asarray(np.tile(uv, (reps, 1, 1))[:n], dtype)
-        comp = compile_times(make, u)
-        f = made[-1]
-        res = jax.block_until_ready(f(u))
-        t = time_call(f, u)
+        solve = jax.vmap(lambda x, method=method: js.depth_from_face(cam, x, face, method=method))
+        comp, res, t = jit_and_time(solve, u)
         if n >= len(uv):
             out = res
         rows.append(
