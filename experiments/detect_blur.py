@@ -17,6 +17,7 @@ side by side on the same images:
 Per row: median, p90 and largest vertex error [px] and failures, for both.
 
   python experiments/detect_blur.py [--poses 48] [--out results/detect_blur.json]
+      [--rows SUBSTRING ...]  (only the rows whose label contains one of them)
 """
 
 from __future__ import annotations
@@ -101,14 +102,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--poses", type=int, default=48)
     ap.add_argument("--out", default="results/detect_blur.json")
+    ap.add_argument("--rows", nargs="*", default=None, help="only the rows whose label contains one of these")
     args = ap.parse_args()
+    selected = [(n, m) for n, m in ROWS if args.rows is None or any(s in n for s in args.rows)]
     started = environment()
     scenes = views(args.poses)
     rows = []
     print(
         f"{'sensor':46s} {'jaxservo median / p90 / max [px]':>34s} {'cornerSubPix median / p90 / max':>34s}"
     )
-    for name, model in ROWS:
+    for name, model in selected:
         t0 = time.perf_counter()
         ours, peer, fails, peer_fails = [], [], 0, 0
         for i, (uv, img) in enumerate(scenes):

@@ -13,7 +13,9 @@ Pipeline (OpenCV, NumPy; no JAX):
    kept by any blur: pixel integration, multisampling, interpolation; the
    half-level cut is not, by up to 0.09 px); a total-least-squares line is fitted
    to the cuts of each side, and adjacent lines intersect at the vertices
-   (perspective keeps the square's sides straight: no lens distortion);
+   (perspective keeps the square's sides straight: no lens distortion); a side
+   whose light ground is clipped (``DetectorConfig.saturation``) is instead
+   fitted, on its pixels, by a blurred step clipped at that level;
 4. labels 1-4 as the model's (:func:`jaxservo.square`: 1 a corner, 2 and 3
    its neighbours, 4 opposite 1). The image orientation of the cycle
    1 -> 2 -> 4 -> 3 is fixed by seeing the face from its front; which corner is
@@ -78,6 +80,16 @@ class DetectorConfig:
         edge fit, which assumes levels proportional to light (1: linear). A
         gamma of 2.2 left uncorrected moves the vertices by 0.14 px (median)
         when sharp and 0.78 px under a blur of sigma 1.5 px (docs/vision.md).
+      saturation: the grey level (as in the image, before ``gamma``) at which the
+        camera clips. Where a side's ground, just beyond its band, is at this
+        level (within half a grey level), it is saturated and the grey level is
+        not linear in the dark coverage there: the side's edge is then fitted,
+        on its pixels, by a step blurred by a Gaussian and the pixel box and
+        clipped at this level, instead of by its area cut. At exposure 1.3 (the
+        ground, 1.3 x 230, clipped after the blur) the area cut moved the
+        vertices by 0.12 px (median) when sharp and 0.63 px under a blur of
+        sigma 1.5 px; the fit, by 0.003 and 0.004 px. ``None``: every side by its
+        area cut.
     """
 
     min_area_px: float = 200.0
@@ -90,6 +102,7 @@ class DetectorConfig:
     marker_fraction: float | None = 0.45
     marker_radius_fraction: float = 0.075
     gamma: float = 1.0
+    saturation: float | None = 255.0
 
     def check(self, prefix: str = "") -> None:
         p = prefix
@@ -122,6 +135,12 @@ class DetectorConfig:
             self.marker_radius_fraction,
         )
         require(0.2 <= self.gamma <= 5, p + "gamma", "in [0.2, 5] (1: linear levels)", self.gamma)
+        require(
+            self.saturation is None or self.min_contrast < self.saturation <= 255,
+            p + "saturation",
+            "a grey level in (min_contrast, 255], or null for no clipped-edge fit",
+            self.saturation,
+        )
 
 
 class Detection(NamedTuple):
@@ -336,7 +355,10 @@ def _refine(grey_f: np.ndarray, poly: np.ndarray, cfg: DetectorConfig):
     median of the profiles' outer ends), until the measured sigma stops growing.
     Under a blur of sigma 2 px the ends of a 4 px band are still on the slope:
     read as the levels, they moved the vertices by 0.6 px (median; 0.002 px now,
-    docs/vision.md)."""
+    docs/vision.md). Sides whose ground is saturated are then refitted by
+    :func:`_clipped_pass` where their pixels show clipping
+    (:data:`_CLIP_EVIDENCE`), up to :data:`_WIDEN_PASSES` times, until the
+    fitted sigma no longer moves the band."""
     centre = poly.mean(axis=0)
     sides = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
     band = min(cfg.band_px, 0.2 * sides.min())
@@ -370,6 +392,28 @@ def _refine(grey_f: np.ndarray, poly: np.ndarray, cfg: DetectorConfig):
         if sigma_new <= 1.05 * sigma:
             break
         sigma = sigma_new
+    # A saturated ground clips the light side of the edges, which biases their area
+    # cuts (by 0.63 px, median, at exposure 1.3 and a blur of sigma 1.5 px): refit
+    # those sides by a blurred, clipped step, on the band of the fitted sigma.
+    passes = 0 if cfg.saturation is None else _WIDEN_PASSES
+    level = 255.0 * (cfg.saturation / 255.0) ** cfg.gamma if passes else 255.0
+    for k_pass in range(passes):
+        side = float(np.min(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))
+        band = _band(side, sigma, cfg)
+        fit = _clipped_pass(grey_f, corners, sigma, cfg, level)
+        if fit is None:
+            break
+        refits, sigma_fit, cost, cost_pinned = fit
+        if k_pass == 0 and cost_pinned < _CLIP_EVIDENCE * cost:
+            break  # not clipped after the blur: the area cuts stand
+        lines = [refits.get(k, line) for k, line in enumerate(lines)]
+        corners = _intersect(lines)
+        if isinstance(corners, str):
+            return None, corners
+        sigma = sigma_fit
+        # again only if the fitted sigma moves the band (by a profile step or more)
+        if np.max(np.abs(np.subtract(_band(side, sigma, cfg), band))) < _STEP:
+            break
     rms = np.asarray(rms)
     if rms.max() > cfg.max_line_rms_px:
         return None, f"edge points off a straight line (rms {rms.max():.2f} px > {cfg.max_line_rms_px:g})"
@@ -380,17 +424,24 @@ def _refine(grey_f: np.ndarray, poly: np.ndarray, cfg: DetectorConfig):
     return (corners, rms, float(np.median(contrast))), ""
 
 
-def _fine_pass(grey_f, corners, sigma, cfg):
-    """Edges across the sides of ``corners`` for a blur of ``sigma`` [px]: profiles
-    centred on the current lines (see :func:`_refine`). Returns ``(lines, rms,
-    contrast, sigma measured on these profiles)`` or a failure reason."""
-    side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+def _band(side: float, sigma: float, cfg: DetectorConfig) -> tuple[float, float]:
+    """How far the profiles of :func:`_fine_pass` reach inside and outside the
+    edges [px] of a square of shortest ``side`` [px] under a blur of ``sigma``
+    [px] (see :func:`_refine`)."""
     reach = max(cfg.band_px, _BAND_SIGMAS * sigma + 1.0)
     marker_gap = np.inf
     if cfg.marker_fraction is not None:
         rim = (0.5 * cfg.marker_fraction - cfg.marker_radius_fraction) * side
         marker_gap = rim - _MARKER_SIGMAS * sigma
-    r_in = max(1.0, min(reach, 0.2 * side, marker_gap))
+    return max(1.0, min(reach, 0.2 * side, marker_gap)), reach
+
+
+def _fine_pass(grey_f, corners, sigma, cfg):
+    """Edges across the sides of ``corners`` for a blur of ``sigma`` [px]: profiles
+    centred on the current lines (see :func:`_refine`). Returns ``(lines, rms,
+    contrast, sigma measured on these profiles)`` or a failure reason."""
+    side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+    r_in, reach = _band(side, sigma, cfg)
     inside = _centre_level(grey_f, corners, _diagonal_centre(corners), side)
     return edge_lines(
         grey_f,
@@ -466,6 +517,198 @@ def _outer_width(dark: np.ndarray, r: np.ndarray, cut: np.ndarray) -> float:
     part = np.clip((r[None, 1:] - cut[:, None]) / dr[None, :], 0.0, 1.0)  # of each step beyond the edge
     wsum = np.sum(part * 0.5 * (f[:, 1:] + f[:, :-1]) * dr[None, :], axis=1)
     return float(2.0 * np.sqrt(np.pi) * np.median(wsum))
+
+
+#: Pixels of the clipped-edge fit (:func:`_clipped_pass`) are modelled as
+#: boxes: integrated exactly along the axis nearer the edge's normal and by at
+#: most this many midpoints along the other.
+_CLIP_SUBSAMPLES = 8
+#: Smallest Gaussian sigma of the clipped-edge model [px] (a sharp edge: the
+#: pixel box alone).
+_CLIP_MIN_SIGMA = 0.03
+#: Levenberg-Marquardt iterations of the clipped-edge fit.
+_CLIP_ITERATIONS = 40
+#: A side's ground is saturated when the median of its pixels within a pixel of
+#: the band's outer end is within this many grey levels of the clipping level.
+_CLIP_TOLERANCE = 0.5
+#: The clipped-edge fit's contrast ``C`` is kept below this many times the
+#: clipped one (``level - inside``): beyond, the edge's mid-level is clipped and
+#: the light level is not measurable (the fit would trade it for the blur).
+_CLIP_MAX_GAIN = 3.0
+#: The clipped-edge fit replaces a square's area cuts only where it fits the
+#: pixels of its saturated sides this many times better (sum of squares) than the
+#: same model with the light level at the clipping level (nothing clipped): a
+#: ground that is at the clipping level but was not clipped after the blur
+#: (rendered white, say, clipped before the pixel integration) keeps the area
+#: cuts, which are exact there and which the fixed blur model is not (measured:
+#: at most 1.08 times better on the rendered squares of
+#: tests/test_render_distortion.py; at least 2.5 times at exposure 1.3 when sharp,
+#: and 20 times under a blur of sigma 1.5 px, on the 24 poses of
+#: experiments/detect_blur.py).
+_CLIP_EVIDENCE = 2.0
+
+
+def _ncdf(x: np.ndarray) -> np.ndarray:
+    """The standard normal distribution function, vectorized: ``erfc`` from its
+    Chebyshev fit (Numerical Recipes' ``erfcc``, relative error below 1.2e-7)."""
+    z = np.abs(x) * np.sqrt(0.5)
+    t = 1.0 / (1.0 + 0.5 * z)
+    c = (-0.82215223, 1.48851587, -1.13520398, 0.27886807, -0.18628806, 0.09678418, 0.37409196, 1.00002368)
+    poly = np.full_like(t, 0.17087277)
+    for ck in c:
+        poly = ck + t * poly
+    tail = 0.5 * t * np.exp(-z * z - 1.26551223 + t * poly)  # 1 - Phi(|x|)
+    return np.where(x >= 0, 1.0 - tail, tail)
+
+
+def _light_fraction(d: np.ndarray, normal: np.ndarray, sigma: float):
+    """The light fraction (P,) of pixels whose centres lie ``d`` (P,) [px] beyond
+    a straight edge of unit ``normal`` (towards the light), for a step blurred by
+    a Gaussian of ``sigma`` [px] and integrated over the pixel box, with its
+    derivatives in ``d`` and ``sigma``.
+
+    Along the normal the box is the sum of two uniform spreads, of half-widths
+    ``a >= b`` (half the normal's larger and smaller component): the one of ``a``
+    is integrated in closed form (``sigma psi(x / sigma)``, ``psi(u) = u Phi(u) +
+    phi(u)`` the antiderivative of ``Phi``), the other by
+    midpoints at most a quarter sigma apart (and at most :data:`_CLIP_SUBSAMPLES`)."""
+    a = 0.5 * float(np.max(np.abs(normal)))
+    b = 0.5 * float(np.min(np.abs(normal)))
+    m = min(_CLIP_SUBSAMPLES, max(2, math.ceil(8.0 * b / sigma)))  # midpoints 1/4 sigma apart
+    y = ((np.arange(m) + 0.5) / m - 0.5) * 2.0 * b
+    x = d[:, None] + y[None, :]
+    up, um = (x + a) / sigma, (x - a) / sigma
+    cp, cm = _ncdf(up), _ncdf(um)
+    pp, pm = np.exp(-0.5 * up * up), np.exp(-0.5 * um * um)
+    inv = 1.0 / np.sqrt(2 * np.pi)
+    frac = sigma * ((up * cp - um * cm) + inv * (pp - pm)).mean(axis=1) / (2 * a)
+    d_d = (cp - cm).mean(axis=1) / (2 * a)
+    d_sigma = inv * (pp - pm).mean(axis=1) / (2 * a)
+    return frac, d_d, d_sigma
+
+
+def _side_pixels(grey_f, a, b, n, *, r_in, r_out, edge_margin, level):
+    """The pixels along side ``a``-``b`` (outward normal ``n``) of the clipped-edge
+    fit: centres within the side's middle ``1 - 2 edge_margin``, from ``r_in`` px
+    inside to ``r_out`` px outside. Returns ``(grey levels, offsets along the
+    side from its middle, offsets along n)`` [px], or None when the side's ground
+    (its pixels within a pixel of ``r_out``, median) is not at the clipping
+    ``level`` (within :data:`_CLIP_TOLERANCE`)."""
+    h, w = grey_f.shape
+    L = float(np.linalg.norm(b - a))
+    tdir = (b - a) / L
+    ends = np.array([a + s * (b - a) + r * n for s in (edge_margin, 1 - edge_margin) for r in (-r_in, r_out)])
+    lo = np.maximum(np.floor(ends.min(axis=0)).astype(int), 0)
+    hi = np.minimum(np.ceil(ends.max(axis=0)).astype(int), [w - 1, h - 1])
+    if np.any(hi <= lo):
+        return None
+    U, V = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
+    rel = np.stack([U.ravel(), V.ravel()], axis=1) - a[None, :]
+    t, d = rel @ tdir, rel @ n
+    sel = (t >= edge_margin * L) & (t <= (1 - edge_margin) * L) & (d >= -r_in) & (d <= r_out)
+    y = grey_f[V.ravel()[sel], U.ravel()[sel]].astype(np.float64)
+    t, d = t[sel] - 0.5 * L, d[sel]
+    far = d >= r_out - 1.0
+    if far.sum() < 4 or np.median(y[far]) < level - _CLIP_TOLERANCE:
+        return None
+    return y, t, d
+
+
+def _clipped_pass(grey_f, corners, sigma, cfg, level):
+    """The sides of ``corners`` whose ground is saturated, refitted by a blurred,
+    clipped step: ``({side: (point, unit normal)}, sigma [px], sum of squares,
+    sum of squares with the light level at level)``, or None when no side's
+    ground is saturated (:func:`_side_pixels`; the band of :func:`_fine_pass`
+    for a blur of ``sigma``).
+
+    The area cut (:func:`_edge_cuts`) takes the grey level as linear in the
+    dark coverage between the dark and the light level; clipping breaks that,
+    as the light level is then unknown (above ``level``) and the edge's light
+    side reads flat from where the blurred step passes ``level``. Instead, the
+    saturated sides' pixels are fitted together by ``min(level, I + C F(d -
+    e_k(t)))``: ``F`` the light fraction of a pixel box under a Gaussian blur of
+    sigma (:func:`_light_fraction`), side ``k``'s edge ``e_k(t) = delta_k +
+    beta_k t`` a line (``t`` along the side from its middle), the dark level
+    ``I``, the contrast ``C`` and sigma shared (one ground, one lens); by
+    Levenberg-Marquardt from ``delta = beta = 0``, ``I`` the centre's level, ``C
+    = level - I`` and the measured sigma. Clipped pixels constrain the fit only
+    where the model falls below ``level``; the unclipped slopes and the dark
+    side fix the rest. The same fit with ``C = level - I`` (a light level at
+    ``level``: nothing clipped) gives the second sum of squares, to tell
+    clipping from a ground that is only at the level (:data:`_CLIP_EVIDENCE`);
+    the free fit starts from it too, and the better of the two starts is kept."""
+    side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+    r_in, reach = _band(side, sigma, cfg)
+    inside = _centre_level(grey_f, corners, _diagonal_centre(corners), side)
+    centre = corners.mean(axis=0)
+    sides = []
+    for k in range(4):
+        a, b, n = _side_frame(corners, k, centre)
+        px = _side_pixels(grey_f, a, b, n, r_in=r_in, r_out=reach, edge_margin=cfg.edge_margin, level=level)
+        if px is not None:
+            sides.append((k, a, b, n, *px))
+    if not sides:
+        return None
+    m = len(sides)
+    y = np.concatenate([sd[4] for sd in sides])
+    lengths = [float(np.linalg.norm(sd[2] - sd[1])) for sd in sides]
+
+    def residuals(q, pinned):
+        lev_in, con, log_s = q[2 * m :]
+        if pinned:  # the light level at ``level``: no clipping
+            con = level - lev_in
+        sig = _CLIP_MIN_SIGMA + math.exp(log_s)
+        jac = np.zeros((len(y), 2 * m + 3))
+        model, row = np.empty(len(y)), 0
+        for j, (_, _, _, n, _, t, d) in enumerate(sides):
+            frac, f_d, f_s = _light_fraction(d - q[2 * j] - q[2 * j + 1] * t, n, sig)
+            rows = slice(row, row + len(d))
+            model[rows] = lev_in + con * frac
+            jac[rows, 2 * j] = -con * f_d
+            jac[rows, 2 * j + 1] = -con * f_d * t
+            jac[rows, 2 * m] = 1.0 - frac if pinned else 1.0
+            jac[rows, 2 * m + 1] = 0.0 if pinned else frac
+            jac[rows, 2 * m + 2] = con * f_s * math.exp(log_s)
+            row += len(d)
+        live = model < level  # clipped where the model is at or above the level
+        return np.where(live, model, level) - y, jac * live[:, None]
+
+    def fit(q, pinned):
+        res, jac = residuals(q, pinned)
+        cost, lam = float(res @ res), 1e-3
+        for _ in range(_CLIP_ITERATIONS):
+            A = jac.T @ jac
+            step = np.linalg.solve(A + lam * np.diag(np.diag(A)) + 1e-9 * np.eye(len(q)), -(jac.T @ res))
+            step[-1] = np.clip(step[-1], -2.0, 2.0)
+            trial = q + step
+            trial[-2] = min(max(trial[-2], 1.0), _CLIP_MAX_GAIN * max(level - inside, 1.0))
+            res_t, jac_t = residuals(trial, pinned)
+            cost_t = float(res_t @ res_t)
+            if cost_t <= cost:
+                moved = max(
+                    max(abs(step[2 * j]) + abs(step[2 * j + 1]) * lengths[j] for j in range(m)),
+                    abs(math.exp(trial[-1]) - math.exp(q[-1])),
+                )
+                q, res, jac, cost, lam = trial, res_t, jac_t, cost_t, max(lam / 3.0, 1e-9)
+                if moved < 1e-4:
+                    break
+            elif lam > 1e8:
+                break
+            else:
+                lam *= 4.0
+        return q, cost
+
+    start = np.zeros(2 * m + 3)
+    start[2 * m :] = inside, max(level - inside, 1.0), math.log(max(sigma - _CLIP_MIN_SIGMA, 0.3))
+    q_pinned, cost_pinned = fit(start, True)
+    q_pinned[-2] = max(level - q_pinned[-3], 1.0)
+    q, cost = min((fit(start, False), fit(q_pinned, False)), key=lambda qc: qc[1])
+    lines = {}
+    for j, (k, a, b, n, *_) in enumerate(sides):
+        tdir = (b - a) / lengths[j]
+        normal = n - q[2 * j + 1] * tdir
+        lines[k] = (a + 0.5 * lengths[j] * tdir + q[2 * j] * n, normal / np.linalg.norm(normal))
+    return lines, _CLIP_MIN_SIGMA + math.exp(q[-1]), cost, cost_pinned
 
 
 def _intersect(lines):

@@ -11,6 +11,12 @@ Tolerances:
                    0.025 px at sigma 2 on 24 poses; 4x margin).
   NOISY_MEDIAN_TOL median vertex error with photon and read noise on top of a
                    sigma 1.5 blur [px].
+  SATURATED_MEDIAN_TOL the issue's bound: median vertex error when the light
+                   ground is saturated (exposure 1.3), sharp or under a blur of
+                   sigma 1.5 px [px] (the area cut alone: 0.12 and 0.63 px).
+  SATURATED_MAX_TOL the largest vertex error in those images [px] (measured
+                   0.041 px sharp and 0.038 px at sigma 1.5 on 12 poses; 3.5x
+                   margin).
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ from jaxservo.sensor import SensorModel, apply_sensor, disc_kernel, motion_kerne
 BLUR_MEDIAN_TOL = 0.1
 BLUR_MAX_TOL = 0.1
 NOISY_MEDIAN_TOL = 0.1
+SATURATED_MEDIAN_TOL = 0.1
+SATURATED_MAX_TOL = 0.15
 
 
 def _uniform(level: int, shape=(256, 256)) -> np.ndarray:
@@ -194,10 +202,10 @@ def views():
     return [(uv, synthetic.square_image(uv, marker=c)) for uv, c in _views(12)]
 
 
-def _errors(views, model: SensorModel) -> np.ndarray:
+def _errors(views, model: SensorModel, cfg: detect.DetectorConfig | None = None) -> np.ndarray:
     errs = []
     for i, (uv, img) in enumerate(views):
-        det = detect.detect_square(apply_sensor(img, model, frame=i))
+        det = detect.detect_square(apply_sensor(img, model, frame=i), cfg or detect.DetectorConfig())
         assert det.ok and det.label_source == "marker", (model, i, det.reason)
         errs.append(np.linalg.norm(det.uv - uv, axis=1))
     return np.concatenate(errs)
@@ -212,6 +220,23 @@ def test_detector_is_unbiased_under_blur(views, model):
     e = _errors(views, model)
     assert np.median(e) < BLUR_MEDIAN_TOL, np.median(e)
     assert e.max() < BLUR_MAX_TOL, e.max()
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.5], ids=["sharp", "sigma1.5"])
+def test_detector_fits_a_saturated_ground(views, sigma):
+    # Exposure 1.3: the ground (230) clips at 255 after the blur, so the grey level
+    # is not linear in the dark coverage on the edges' light side.
+    model = SensorModel(exposure=1.3, blur_sigma_px=sigma)
+    e = _errors(views, model)
+    assert np.median(e) < SATURATED_MEDIAN_TOL, np.median(e)
+    assert e.max() < SATURATED_MAX_TOL, e.max()
+    if sigma > 0:
+        # Without the clipped-edge fit the same images are off by more than the
+        # bound (so the test can fail).
+        blind = _errors(views, model, detect.DetectorConfig(saturation=None))
+        assert np.median(blind) > 3 * SATURATED_MEDIAN_TOL, np.median(blind)
+    with pytest.raises(js.ConfigError, match="detector.saturation"):
+        detect.DetectorConfig(saturation=256.0).check("detector.")
 
 
 def test_detector_under_blur_and_noise(views):
