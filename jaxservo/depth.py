@@ -30,10 +30,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo._checks import check_shape
-from jaxservo._linalg import safe_norm, solve_small
+from jaxservo._linalg import safe_norm, solve_small, svd_small
 from jaxservo.camera import Camera, project, ray, undistort_pixels
-from jaxservo.geometry import FACE_PAIRS, TRIPLET_123, TRIPLET_124, Rectangle
+from jaxservo.geometry import FACE_PAIRS, TRIPLET_123, TRIPLET_124, PlanarPoints, Rectangle
 from jaxservo.p3p import p3p_candidates_scalar
+from jaxservo.transforms import so3_exp
 
 Array = jax.Array
 
@@ -1072,3 +1073,312 @@ def two_triplet_depths(
         candidate_valid=jnp.concatenate([r123.candidate_valid, r124.candidate_valid]),
     )
     return TwoTripletResult(combined, r123.z, r124.z, diff, rel)
+
+
+# --------------------------------------------------------------------------
+# n >= 4 coplanar points (a marker board): the planar pose.
+
+#: Default Gauss-Newton steps of :func:`depth_from_plane` from each IPPE pose:
+#: on the 2 x 2 marker board (16 points, 2.4 cm) at 0.2-0.7 m, tilts up to ~60
+#: deg, 0.5 px noise (200 poses), 8 steps leave the depths within 6e-7 relative
+#: of OpenCV's refined ``solvePnP`` (IPPE + ``solvePnPRefineLM``), 12 within 8e-9.
+PLANE_ITERATIONS = 10
+#: Default ``max_rms_px`` of :func:`depth_from_plane` [px]: the largest RMS
+#: reprojection error of the fitted pose that is still valid.
+PLANE_MAX_RMS_PX = 2.0
+
+
+def _plane_residuals(R: Array, t: Array, P: Array, xy: Array, scale: Array):
+    """Per-point residuals ``scale (pi(R P + t) - xy)`` (n, 2) [px] of the pose
+    ``(R, t)`` of the points ``P`` (n, 3), their Jacobian (n, 2, 6) with respect
+    to the left perturbation ``(dt, dw)``: ``p_c -> p_c + dt + dw x p_c``, and the depths (n,)."""
+    p_c = P @ R.T + t[None, :]
+    z = p_c[:, 2]
+    zs = jnp.where(jnp.abs(z) > 1e-12, z, 1e-12)
+    iz = 1.0 / zs
+    X, Y = p_c[:, 0] * iz, p_c[:, 1] * iz
+    r = (jnp.stack([X, Y], axis=-1) - xy) * scale[None, :]
+    zero = jnp.zeros_like(X)
+    # d pi / d p_c (n, 2, 3) and d p_c / d(dt, dw) = [I, -[p_c]x] (n, 3, 6)
+    dpi = jnp.stack(
+        [jnp.stack([iz, zero, -X * iz], axis=-1), jnp.stack([zero, iz, -Y * iz], axis=-1)], axis=1
+    )
+    x, y, w = p_c[:, 0], p_c[:, 1], p_c[:, 2]
+    one = jnp.ones_like(x)
+    dpc = jnp.stack(
+        [
+            jnp.stack([one, zero, zero, zero, w, -y], axis=-1),
+            jnp.stack([zero, one, zero, -w, zero, x], axis=-1),
+            jnp.stack([zero, zero, one, y, -x, zero], axis=-1),
+        ],
+        axis=1,
+    )
+    J = jnp.einsum("nij,njk->nik", dpi, dpc) * scale[None, :, None]
+    return r, J, z
+
+
+def _perturb(R: Array, t: Array, xi: Array) -> tuple[Array, Array]:
+    """The pose ``exp(xi) (R, t)``, ``xi = (dt, dw)`` (6,)."""
+    dR = so3_exp(xi[3:])
+    return dR @ R, dR @ t + xi[:3]
+
+
+def plane_gradient(xi: Array, theta) -> Array:
+    """(6,) gradient of the weighted reprojection cost ``1/2 sum_i w_i |r_i|^2``
+    at the pose ``exp(xi) (R, t)``, ``theta = (xy, P, w, scale, R, t)``: zero at
+    :func:`depth_from_plane`'s optimum (its implicit-function gradient)."""
+    xy, P, w, scale, R, t = theta
+    R, t = _perturb(R, t, xi)
+    r, J, _ = _plane_residuals(R, t, P, xy, scale)
+    return jnp.einsum("ni,nik,n->k", r, J, w)
+
+
+def _plane_homography(P2: Array, xy: Array, w: Array) -> tuple[Array, Array]:
+    """The homography ``xy ~ H (P2, 1)`` (3, 3) of the weighted points by the
+    normalized DLT, and its conditioning: the second-smallest singular value of
+    the normalized system over the largest (0 for collinear points)."""
+    n = P2.shape[0]
+    wsum = jnp.maximum(jnp.sum(w), 1e-30)
+
+    def normalizer(p):
+        c = jnp.sum(w[:, None] * p, axis=0) / wsum
+        dist = jnp.sum(w * safe_norm(p - c[None, :], axis=-1)) / wsum
+        s = jnp.sqrt(2.0) / jnp.where(dist > 0, dist, 1.0)
+        return c, s
+
+    cP, sP = normalizer(P2)
+    cx, sx = normalizer(xy)
+    Pn, xn = (P2 - cP[None, :]) * sP, (xy - cx[None, :]) * sx
+    one, zero = jnp.ones(n, P2.dtype), jnp.zeros(n, P2.dtype)
+    X, Y, u, v = Pn[:, 0], Pn[:, 1], xn[:, 0], xn[:, 1]
+    rows_u = jnp.stack([X, Y, one, zero, zero, zero, -u * X, -u * Y, -u], axis=-1)
+    rows_v = jnp.stack([zero, zero, zero, X, Y, one, -v * X, -v * Y, -v], axis=-1)
+    sw = jnp.sqrt(w)[:, None]
+    A = jnp.concatenate([rows_u * sw, rows_v * sw], axis=0)
+    if A.shape[0] < 9:
+        A = jnp.concatenate([A, jnp.zeros((9 - A.shape[0], 9), A.dtype)], axis=0)
+    _, s, V = svd_small(A)
+    order = jnp.argsort(s)
+    h = V[:, order[0]]
+    cond = s[order[1]] / jnp.maximum(s[order[-1]], 1e-300)
+    Hn = h.reshape(3, 3)
+    TP = jnp.array([[sP, 0.0, -sP * cP[0]], [0.0, sP, -sP * cP[1]], [0.0, 0.0, 1.0]], P2.dtype)
+    Tx_inv = jnp.array([[1.0 / sx, 0.0, cx[0]], [0.0, 1.0 / sx, cx[1]], [0.0, 0.0, 1.0]], P2.dtype)
+    return Tx_inv @ Hn @ TP, cond
+
+
+def _rotation_between(a: Array, b: Array) -> Array:
+    """The rotation (3, 3) of least angle taking the unit vector ``a`` to ``b``."""
+    axis = jnp.cross(a, b)
+    sin = safe_norm(axis)
+    angle = jnp.arctan2(sin, jnp.dot(a, b))
+    return so3_exp(axis / jnp.maximum(sin, 1e-300) * angle)
+
+
+def _translation_given_rotation(R: Array, P: Array, xy: Array, w: Array) -> Array:
+    """The translation (3,) of least algebraic error for the rotation ``R``:
+    ``x_i (r3 . P_i + t_z) = r1 . P_i + t_x`` and likewise ``y``, weighted."""
+    q = P @ R.T
+    x, y = xy[:, 0], xy[:, 1]
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    A = jnp.concatenate([jnp.stack([one, zero, -x], -1), jnp.stack([zero, one, -y], -1)], axis=0)
+    b = jnp.concatenate([x * q[:, 2] - q[:, 0], y * q[:, 2] - q[:, 1]])
+    ww = jnp.concatenate([w, w])
+    t, _ = solve_small(jnp.einsum("ni,nj,n->ij", A, A, ww), jnp.einsum("ni,n,n->i", A, b, ww))
+    return t
+
+
+def _ippe_poses(H: Array, P: Array, xy: Array, w: Array):
+    """The two poses of the planar ambiguity from the homography ``H`` (plane
+    z = 0 to normalized coordinates), by the infinitesimal plane-based pose
+    (Collins and Bartoli, IPPE, 2014): the rotations that give the homography's
+    Jacobian at the points' centroid, each with the translation of least
+    algebraic error (:func:`_translation_given_rotation`)."""
+    dtype = H.dtype
+    wsum = jnp.maximum(jnp.sum(w), 1e-30)
+    c_o = jnp.sum(w[:, None] * P, axis=0) / wsum
+    Hc = H @ jnp.array([[1.0, 0.0, c_o[0]], [0.0, 1.0, c_o[1]], [0.0, 0.0, 1.0]], dtype)
+    h33 = jnp.where(jnp.abs(Hc[2, 2]) > 1e-300, Hc[2, 2], 1e-300)
+    v = Hc[:2, 2] / h33
+    J = (Hc[:2, :2] - v[:, None] * Hc[2, :2][None, :]) / h33
+    k = jnp.concatenate([v, jnp.ones(1, dtype)])
+    Rv = _rotation_between(jnp.array([0.0, 0.0, 1.0], dtype), k / safe_norm(k))
+    B = jnp.array([[1.0, 0.0], [0.0, 1.0]], dtype) @ Rv[:2, :2] - v[:, None] * Rv[2, :2][None, :]
+    det_B = B[0, 0] * B[1, 1] - B[0, 1] * B[1, 0]
+    B_inv = jnp.array([[B[1, 1], -B[0, 1]], [-B[1, 0], B[0, 0]]], dtype) / jnp.where(
+        jnp.abs(det_B) > 1e-300, det_B, 1e-300
+    )
+    A = B_inv @ J
+    ss = jnp.sum(A * A)
+    det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    gamma = jnp.sqrt(jnp.maximum(0.5 * (ss + jnp.sqrt(jnp.maximum(ss * ss - 4.0 * det * det, 0.0))), 1e-300))
+    R22 = A / gamma
+    c0 = jnp.sqrt(jnp.maximum(1.0 - jnp.sum(R22[:, 0] ** 2), 0.0))
+    c1 = jnp.sqrt(jnp.maximum(1.0 - jnp.sum(R22[:, 1] ** 2), 0.0))
+    c1 = jnp.where(jnp.dot(R22[:, 0], R22[:, 1]) > 0, -c1, c1)
+    poses = []
+    for sign in (1.0, -1.0):
+        r1 = jnp.concatenate([R22[:, 0], sign * c0[None]])
+        r2 = jnp.concatenate([R22[:, 1], sign * c1[None]])
+        r1 = r1 / jnp.maximum(safe_norm(r1), 1e-300)
+        r2 = r2 - jnp.dot(r1, r2) * r1
+        r2 = r2 / jnp.maximum(safe_norm(r2), 1e-300)
+        R = Rv @ jnp.stack([r1, r2, jnp.cross(r1, r2)], axis=-1)
+        poses.append((R, _translation_given_rotation(R, P, xy, w)))
+    return poses
+
+
+def _plane_cost(R, t, P, xy, scale, w):
+    """The weighted squared reprojection error [px^2]; inf if non-finite or a used point is behind."""
+    r, _, z = _plane_residuals(R, t, P, xy, scale)
+    cost = jnp.sum(w[:, None] * r * r)
+    return jnp.where(jnp.isfinite(cost) & jnp.all((z > 0) | (w == 0)), cost, jnp.inf)
+
+
+#: Step lengths tried along each Gauss-Newton direction of :func:`depth_from_plane`
+#: (the cheapest is taken; with none cheaper the pose stays).
+_PLANE_STEPS = (1.0, 0.5, 0.25, 0.125)
+
+
+def _plane_gauss_newton(R, t, P, xy, scale, w, iterations: int):
+    """``iterations`` Gauss-Newton steps of the pose, each the cheapest of the
+    lengths :data:`_PLANE_STEPS` along the Gauss-Newton direction, or none if
+    none lowers the cost. Returns ``(R, t, cost)``."""
+    dtype = xy.dtype
+    cost = _plane_cost(R, t, P, xy, scale, w)
+    for _ in range(iterations):
+        r, J, _ = _plane_residuals(R, t, P, xy, scale)
+        JtJ = jnp.einsum("nij,nik,n->jk", J, J, w)
+        g = jnp.einsum("ni,nik,n->k", r, J, w)
+        step, ok = solve_small(JtJ + 1e-12 * jnp.trace(JtJ) * jnp.eye(6, dtype=dtype), -g)
+        step = jnp.where(ok, step, 0.0)
+        R_best, t_best, best = R, t, cost
+        for a in _PLANE_STEPS:
+            R_a, t_a = _perturb(R, t, a * step)
+            cost_a = _plane_cost(R_a, t_a, P, xy, scale, w)
+            better = cost_a < best
+            R_best, t_best = jnp.where(better, R_a, R_best), jnp.where(better, t_a, t_best)
+            best = jnp.where(better, cost_a, best)
+        R, t, cost = R_best, t_best, best
+    return R, t, cost
+
+
+def depth_from_plane(
+    camera: Camera,
+    uv: Array,
+    plane: PlanarPoints,
+    *,
+    iterations: int = PLANE_ITERATIONS,
+    max_rms_px: float = PLANE_MAX_RMS_PX,
+    visible: Array | None = None,
+) -> DepthResult:
+    """Depths of ``n >= 4`` known coplanar points (a marker board) from their pixels.
+
+    The planar pose: the normalized DLT homography of the points (pixels
+    undistorted, :func:`jaxservo.undistort_pixels`), decomposed, then
+    ``iterations`` Gauss-Newton steps on the reprojection error, each residual
+    scaled by ``(fx, fy)`` so the cost is in pixels (OpenCV's ``solvePnP`` cost
+    for a pinhole). The depths are the fitted points' ``z`` in the camera frame.
+    Differentiable with respect to the pixels, the intrinsics and the points by
+    the implicit function theorem at the optimum (:func:`plane_gradient`).
+
+    Args:
+      camera: intrinsics.
+      uv: (n, 2) pixels of the points, in the order of ``plane.p_o``.
+      plane: the model (:class:`jaxservo.geometry.PlanarPoints`), ``p_o`` (n, 3)
+        [m] with ``z = 0``.
+      iterations: Gauss-Newton steps (unrolled).
+      max_rms_px: the largest RMS reprojection error [px] that is still valid.
+      visible: optional (n,) bool: the points to use (the others' pixels may be
+        anything; their depths are still the model's).
+
+    Returns:
+      :class:`DepthResult`: ``z`` (n,) depths of the fitted points, ``p_c = z m``
+      on the measured rays, ``residual`` the largest pair-distance error of
+      ``p_c`` against the model [m] over the used points, ``candidates`` (1, n).
+      ``valid`` needs finite intrinsics with ``fx, fy > 0``, at least four used
+      points with finite pixels within :data:`MAX_OUTSIDE` image sizes and not
+      all on one line (the homography's second-smallest singular value above
+      ``1e-6`` (float64; ``1e-3`` float32) of the largest), every fitted depth
+      positive, and an RMS reprojection error within ``max_rms_px``.
+
+    Raises:
+      ValueError: an argument has the wrong shape (at trace time).
+    """
+    dims = {}
+    check_shape("depth_from_plane", "uv", uv, ("n", 2), dims)
+    check_shape("depth_from_plane", "plane.p_o", plane.p_o, ("n", 3), dims)
+    check_shape("depth_from_plane", "visible", visible, ("n",), dims)
+    n = uv.shape[0]
+    if n < 4:
+        raise ValueError(f"depth_from_plane: needs at least 4 points, got uv of shape {uv.shape}")
+    dtype = uv.dtype
+    P = jnp.asarray(plane.p_o, dtype)
+    use = jnp.ones(n, bool) if visible is None else jnp.asarray(visible, bool)
+    size = jnp.asarray([[camera.width, camera.height]], dtype)
+    lo, hi = -0.5 - MAX_OUTSIDE * size, size - 0.5 + MAX_OUTSIDE * size
+    good = jnp.all(jnp.isfinite(uv) & (uv >= lo) & (uv <= hi), axis=-1)
+    centre = jnp.broadcast_to(
+        jnp.stack([jnp.asarray(camera.cx, dtype), jnp.asarray(camera.cy, dtype)]), uv.shape
+    )
+    uv_safe = jnp.where((use & good)[:, None], uv, jnp.where(jnp.isfinite(centre), centre, 0.0))
+    if camera.distortion is None:
+        m, converged = ray(camera, uv_safe), jnp.ones(n, bool)
+    else:
+        xy_u, converged = undistort_pixels(camera, uv_safe)
+        m = jnp.concatenate([xy_u, jnp.ones_like(xy_u[:, :1])], axis=-1)
+    m = jnp.where(
+        jnp.isfinite(m), m, jnp.concatenate([jnp.zeros_like(m[:, :2]), jnp.ones_like(m[:, 2:])], -1)
+    )
+    points_ok = jnp.all(jnp.isfinite(P)) & jnp.all(jnp.abs(P[:, 2]) <= 1e-9 + 1e-6 * jnp.max(jnp.abs(P)))
+    P = jnp.where(jnp.isfinite(P), P, 0.0)
+    w_used = use & good & converged
+    input_ok = _camera_ok(camera) & points_ok & jnp.all(jnp.where(use, good & converged, True))
+    input_ok = input_ok & (jnp.sum(w_used) >= 4)
+    w = w_used.astype(dtype)
+    xy = m[:, :2]
+    scale = jnp.stack([jnp.asarray(camera.fx, dtype), jnp.asarray(camera.fy, dtype)])
+    scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
+    sg = jax.lax.stop_gradient
+    xy_s, P_s, scale_s = sg(xy), sg(P), sg(scale)
+    H, cond = _plane_homography(P_s[:, :2], xy_s, w)
+    # Both poses of the planar ambiguity, each refined; the cheaper one is kept.
+    poses = _ippe_poses(H, P_s, xy_s, w)
+    R2, t2 = jnp.stack([p[0] for p in poses]), jnp.stack([p[1] for p in poses])
+    R2, t2, costs = jax.vmap(lambda R, t: _plane_gauss_newton(R, t, P_s, xy_s, scale_s, w, iterations))(
+        R2, t2
+    )
+    second = costs[1] < costs[0]
+    R, t = jnp.where(second, R2[1], R2[0]), jnp.where(second, t2[1], t2[0])
+    r, _, z_fit = _plane_residuals(R, t, P_s, xy_s, scale_s)
+    rms = jnp.sqrt(jnp.sum(w[:, None] * r * r) / jnp.maximum(jnp.sum(w), 1.0))
+    tol = 1e-6 if dtype == jnp.float64 else 1e-3
+    valid = (
+        input_ok
+        & (cond > tol)
+        & jnp.all(z_fit > 0)
+        & jnp.all(jnp.isfinite(z_fit))
+        & jnp.all(jnp.isfinite(R))
+        & (rms <= max_rms_px)
+    )
+    R = jnp.where(jnp.isfinite(R), R, jnp.eye(3, dtype=dtype))
+    t = jnp.where(jnp.isfinite(t), t, jnp.zeros(3, dtype))
+    xi = implicit_root(plane_gradient, jnp.zeros(6, dtype), (xy, P, w, scale, R, t), valid.astype(dtype))
+    R, t = _perturb(R, t, xi)
+    z = (P @ R.T + t[None, :])[:, 2]
+    z = jnp.where(jnp.isfinite(z) & valid, z, jnp.where(jnp.isfinite(z), z, 0.0))
+    p_c = z[:, None] * m
+    i, j = np.triu_indices(n, 1)
+    d_model = safe_norm(P[i] - P[j], axis=-1)
+    err = jnp.abs(safe_norm(p_c[i] - p_c[j], axis=-1) - d_model)
+    pair_used = w_used[i] & w_used[j]
+    residual = jnp.max(jnp.where(pair_used, err, 0.0))
+    return DepthResult(
+        z=z,
+        p_c=p_c,
+        valid=valid,
+        residual=jnp.where(jnp.isfinite(residual), residual, jnp.inf),
+        iterations=jnp.asarray(iterations, jnp.int32),
+        candidates=z[None, :],
+        candidate_valid=valid[None],
+    )

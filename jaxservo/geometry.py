@@ -67,6 +67,24 @@ def square(side: Array | float = 0.02) -> Rectangle:
     return Rectangle(side, side)
 
 
+@dataclasses.dataclass(frozen=True)
+class PlanarPoints:
+    """``n >= 4`` known points of a planar target (a marker board), ``p_o`` (n, 3)
+    [m] in its frame with ``z = 0`` (the plane), in a fixed order: the model of
+    :func:`jaxservo.depth_from_plane`, and a vision episode's ``face_model`` when
+    the target has more than the four vertices of a face. A frozen pytree
+    (``p_o`` traced)."""
+
+    p_o: Array
+
+    def vertices(self) -> Array:
+        """(n, 3) the points [m], as :meth:`Rectangle.vertices` (one model API)."""
+        return jnp.asarray(self.p_o)
+
+
+jax.tree_util.register_dataclass(PlanarPoints, data_fields=["p_o"], meta_fields=[])
+
+
 # Cuboid vertex k = i + 2 j + 4 l sits at ((i - 1/2) a, (j - 1/2) b, (l - 1/2) c).
 # Each face: (corner, neighbour, neighbour, opposite) so that v4 = v2 + v3 - v1,
 # and (v2 - v1) x (v3 - v1) is the outward normal.

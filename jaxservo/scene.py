@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import mujoco
 import numpy as np
 
@@ -264,6 +265,83 @@ def marker_target_model(
     # the white cells as white as the plate around them
     mat.rgba = plate.rgba if plate is not None else [1.0, 1.0, 1.0, 1.0]
     sq.material = "fiducial"
+    dot = spec.geom(MARKER_DOT_GEOM)
+    if dot is not None:
+        spec.delete(dot)
+    m = spec.compile()
+    ref = load_mj_model(path, joint_limits=joint_limits, timestep=timestep)
+    m.opt.disableflags = ref.opt.disableflags
+    m.opt.timestep = ref.opt.timestep
+    return m
+
+
+# ----------------------------------------------------------------------------- board target
+
+
+def _grid_board_geometry(board) -> tuple[int, int, int, int]:
+    """``(columns, rows, cells per marker, cells between markers)`` of a square-cell
+    ``cv2.aruco.GridBoard`` whose separation is a whole number of marker cells."""
+    if not isinstance(board, cv2.aruco.GridBoard):
+        raise TypeError(f"board must be a cv2.aruco.GridBoard, got {type(board).__name__}")
+    cols, rows = board.getGridSize()
+    cells = board.getDictionary().markerSize + 2
+    sep = board.getMarkerSeparation() / board.getMarkerLength() * cells
+    if abs(sep - round(sep)) > 1e-9 or round(sep) < 1:
+        raise ValueError(
+            "board_target_model: the separation must be a whole number (>= 1) of the marker's"
+            f" {cells} cells (marker length / {cells}), got {sep:g} cells"
+        )
+    return int(cols), int(rows), cells, int(round(sep))
+
+
+def board_target_points(board) -> np.ndarray:
+    """(4 M, 3) points [m] of the M markers of ``board`` (a ``cv2.aruco.GridBoard``)
+    in the *target* frame of :func:`board_target_model`: :func:`jaxservo.fiducial.board_points`
+    moved so that the board's centre is the target frame's origin (``z = 0`` on the
+    printed face; ``x`` down the print, ``y`` to its right, as the marker target's)."""
+    cols, rows, cells, sep = _grid_board_geometry(board)
+    p = fiducial.board_points(board)
+    L = board.getMarkerLength()
+    size = np.array([rows * L + (rows - 1) * sep * L / cells, cols * L + (cols - 1) * sep * L / cells, 0.0])
+    return p - size / 2
+
+
+def board_target_model(
+    board,
+    *,
+    texels_per_cell: int = 16,
+    path=None,
+    joint_limits: bool = False,
+    timestep: float | None = None,
+) -> mujoco.MjModel:
+    """The shipped model (or the MJCF at ``path``) with the marker board ``board``
+    (a ``cv2.aruco.GridBoard``, its separation a whole number of marker cells)
+    printed on the target instead of the 2 cm square: the ``square`` geom grows to
+    the board's size, centred on the target frame, textured with OpenCV's image of
+    the board (turned as :func:`marker_texture` turns a marker), and the
+    ``marker`` dot is removed. The target frame and site are unchanged; the
+    points are :func:`board_target_points`. Loaded with
+    :func:`jaxservo.arm.load_mj_model`'s options."""
+    cols, rows, cells, sep = _grid_board_geometry(board)
+    if isinstance(texels_per_cell, bool) or not isinstance(texels_per_cell, int | np.integer):
+        raise ValueError(f"board_target_model: texels_per_cell must be an integer, got {texels_per_cell!r}")
+    if not 1 <= texels_per_cell <= 64:
+        raise ValueError(f"board_target_model: texels_per_cell must be in [1, 64], got {texels_per_cell!r}")
+    t = int(texels_per_cell)
+    h_cells, w_cells = rows * cells + (rows - 1) * sep, cols * cells + (cols - 1) * sep
+    printed = board.generateImage((w_cells * t, h_cells * t), marginSize=0, borderBits=1)
+    img = np.ascontiguousarray(np.rot90(printed))
+    spec = mujoco.MjSpec.from_file(str(path or model_path()))
+    sq = spec.geom(SQUARE_GEOM)
+    if sq is None or sq.type != mujoco.mjtGeom.mjGEOM_BOX:
+        raise ValueError(f"board_target_model: the model has no box geom {SQUARE_GEOM!r}")
+    L = board.getMarkerLength()
+    # the geom's x is the print's rows (target x), its y the print's columns
+    sq.size = [h_cells * L / cells / 2, w_cells * L / cells / 2, sq.size[2]]
+    mat = _grey_material(spec, "board_target", img)
+    plate = spec.material("plate")
+    mat.rgba = plate.rgba if plate is not None else [1.0, 1.0, 1.0, 1.0]
+    sq.material = "board_target"
     dot = spec.geom(MARKER_DOT_GEOM)
     if dot is not None:
         spec.delete(dot)

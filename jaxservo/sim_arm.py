@@ -211,8 +211,8 @@ def arm_vision_step(
     frame_dt: float,
 ) -> tuple[Array, Array, LawOutput, VisionState]:
     """One vision-loop update on the arm: the shared law
-    (:func:`jaxservo.vision_law.vision_step`) on this frame's image ``uv`` (4, 2)
-    and its true depths ``z_true`` (4,),
+    (:func:`jaxservo.vision_law.vision_step`) on this frame's image ``uv`` (n, 2)
+    and its true depths ``z_true`` (n,) (n = 4 for a face, more for a board),
     then the joint-velocity reference through the damped inverse of the
     controller's camera Jacobian ``J_c`` (6, nv) (from its hand-eye model).
 

@@ -48,13 +48,13 @@ from jaxservo.config import ConfigError, Seed, require
 from jaxservo.depth import two_triplet_depths
 from jaxservo.detect import Detection, DetectorConfig, detect_square
 from jaxservo.distortion import LensConfig
-from jaxservo.geometry import square
+from jaxservo.geometry import PlanarPoints, square
 from jaxservo.joint_control import PIGains, pi_init
 from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT
 from jaxservo.render import Renderer
 from jaxservo.sampling import sample_face_pose
 from jaxservo.scenario import RunConfig, build_scenario, run_scenario
-from jaxservo.scene import marker_target_model
+from jaxservo.scene import board_target_model, board_target_points, marker_target_model
 from jaxservo.sensor import SensorModel, apply_sensor
 from jaxservo.sim_arm import arm_vision_step
 from jaxservo.stats import error_summary
@@ -122,8 +122,10 @@ class LensDetector:
 # --------------------------------------------------------------------------- the target
 
 
-#: The targets the vision jobs can render and detect.
-TargetKind = Literal["square", "marker"]
+#: The targets the depth job can render and detect (faces of four vertices).
+DepthTargetKind = Literal["square", "marker"]
+#: The targets the servo job can render and detect: a face, or a marker board.
+TargetKind = Literal["square", "marker", "board"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,22 +186,143 @@ def detect_marker_target(
     return Detection(True, np.asarray(d.uv, np.float64), "", "marker", np.asarray(d.line_rms_px), d.contrast)
 
 
-def target_detector(camera: Camera, target_kind: str, detector: DetectorConfig, marker: MarkerTargetConfig):
+@dataclasses.dataclass(frozen=True)
+class BoardTargetConfig:
+    """The marker board printed on the target when ``target_kind`` is ``board``
+    (:func:`jaxservo.scene.board_target_model`): a ``cv2.aruco.GridBoard`` of
+    ``columns x rows`` markers centred on the target frame, servoed on all its
+    ``4 columns rows`` corners (depths by :func:`jaxservo.depth_from_plane`).
+
+    Attributes:
+      columns, rows: markers across and down the print.
+      marker_mm: side of a marker's outer black border [mm].
+      separation_mm: gap between markers [mm]; a whole number of the marker's
+        cells (``marker_mm / (bits + 2)``, 1.25 mm for 10 mm AprilTag 36h11).
+      first_id: ID of the first marker (the others follow, row by row).
+      texels_per_cell: texture texels per marker cell.
+      detector: the marker detector's settings (:class:`jaxservo.fiducial.FiducialConfig`);
+        its ``dictionary`` and ``border_bits`` are those of the printed board too.
+    """
+
+    columns: int = 2
+    rows: int = 2
+    marker_mm: float = 10.0
+    separation_mm: float = 5.0
+    first_id: int = 0
+    texels_per_cell: int = 16
+    detector: fiducial.FiducialConfig = fiducial.FiducialConfig()
+
+    def check(self, prefix: str = "") -> None:
+        p = prefix
+        self.detector.check(p + "detector.")
+        for name in ("columns", "rows"):
+            v = getattr(self, name)
+            require(
+                not isinstance(v, bool) and isinstance(v, int) and 1 <= v <= 8,
+                p + name,
+                "an integer in [1, 8]",
+                v,
+            )
+        require(self.columns * self.rows >= 2, p + "rows", "at least 2 markers (columns x rows)", self.rows)
+        require(2.0 <= self.marker_mm <= 50.0, p + "marker_mm", "a side in [2, 50] mm", self.marker_mm)
+        cells = fiducial.marker_cells(self.detector.dictionary, 1)
+        sep = self.separation_mm / self.marker_mm * cells
+        require(
+            0 < self.separation_mm <= 2 * self.marker_mm and abs(sep - round(sep)) < 1e-9 and round(sep) >= 1,
+            p + "separation_mm",
+            f"a whole number (>= 1) of marker cells of {self.marker_mm / cells:g} mm, at most 2 markers",
+            self.separation_mm,
+        )
+        n = int(fiducial.dictionary(self.detector.dictionary).bytesList.shape[0])
+        require(
+            not isinstance(self.first_id, bool)
+            and isinstance(self.first_id, int)
+            and 0 <= self.first_id <= n - self.columns * self.rows,
+            p + "first_id",
+            f"an integer in [0, {n - self.columns * self.rows}] (IDs of {self.detector.dictionary})",
+            self.first_id,
+        )
+        require(
+            not isinstance(self.texels_per_cell, bool)
+            and isinstance(self.texels_per_cell, int)
+            and 1 <= self.texels_per_cell <= 64,
+            p + "texels_per_cell",
+            "an integer in [1, 64]",
+            self.texels_per_cell,
+        )
+
+    def board(self):
+        """The ``cv2.aruco.GridBoard``."""
+        return fiducial.grid_board(
+            self.detector.dictionary,
+            (self.columns, self.rows),
+            self.marker_mm * 1e-3,
+            self.separation_mm * 1e-3,
+            self.first_id,
+        )
+
+    def points(self) -> np.ndarray:
+        """(4 M, 3) the board's points in the target frame [m] (:func:`jaxservo.scene.board_target_points`)."""
+        return board_target_points(self.board())
+
+
+def detect_board_target(
+    image: np.ndarray, cfg: BoardTargetConfig = BoardTargetConfig(), *, reference: np.ndarray | None = None
+) -> Detection:
+    """Every corner of the board ``cfg`` (:func:`jaxservo.fiducial.detect_board`)
+    as a :class:`jaxservo.detect.Detection` of ``4 M`` points in the order of
+    :meth:`BoardTargetConfig.points`, or ``ok = False``, NaN ``uv`` and a
+    ``reason`` naming the markers not found (the servo's feature vector needs
+    them all)."""
+    del reference  # the IDs and the patterns fix the labels
+    board = cfg.board()
+    ids = np.asarray(board.getIds()).reshape(-1)
+    found = fiducial.detect_board(image, board, cfg.detector)
+    uv = np.full((4 * len(ids), 2), np.nan)
+    have = set()
+    for k, i in enumerate(ids):
+        sel = found.ids == i
+        if sel.sum() == 4:
+            uv[4 * k : 4 * k + 4] = found.image_points[sel][np.argsort(found.labels[sel])]
+            have.add(int(i))
+    missing = [int(i) for i in ids if int(i) not in have]
+    if missing:
+        return Detection(False, np.full_like(uv, np.nan), f"board markers {missing} not found or not refined")
+    return Detection(True, uv, "", "board", np.full(4, np.nan), float("nan"))
+
+
+def target_detector(
+    camera: Camera,
+    target_kind: str,
+    detector: DetectorConfig,
+    marker: MarkerTargetConfig,
+    board: BoardTargetConfig | None = None,
+):
     """The :class:`LensDetector` of a vision job's target on ``camera``."""
     if target_kind == "marker":
         return LensDetector(camera, detector, lambda im, reference=None: detect_marker_target(im, marker))
+    if target_kind == "board":
+        board = BoardTargetConfig() if board is None else board
+        return LensDetector(camera, detector, lambda im, reference=None: detect_board_target(im, board))
     return LensDetector(camera, detector)
 
 
 def target_model(
     target_kind: str,
     marker: MarkerTargetConfig = MarkerTargetConfig(),
+    board: BoardTargetConfig | None = None,
     *,
     joint_limits: bool = False,
     timestep: float | None = None,
 ) -> mujoco.MjModel:
-    """The model a vision job renders: the shipped MJCF (``square``) or
-    :func:`jaxservo.scene.marker_target_model` of ``marker`` (``marker``)."""
+    """The model a vision job renders: the shipped MJCF (``square``),
+    :func:`jaxservo.scene.marker_target_model` of ``marker`` (``marker``) or
+    :func:`jaxservo.scene.board_target_model` of ``board`` (``board``)."""
+    if target_kind == "board":
+        board = BoardTargetConfig() if board is None else board
+        return board_target_model(
+            board.board(), texels_per_cell=board.texels_per_cell, joint_limits=joint_limits, timestep=timestep
+        )
     if target_kind == "marker":
         return marker_target_model(
             marker.detector.dictionary,
@@ -257,12 +380,12 @@ class VisionDepthConfig:
     lens: LensConfig | None = None
     sensor: SensorModel = SensorModel()
     seed: Seed = 0
-    target_kind: TargetKind = "square"
+    target_kind: DepthTargetKind = "square"
     marker: MarkerTargetConfig = MarkerTargetConfig()
 
     def check(self, prefix: str = "") -> None:
         p = prefix
-        _check_target(self, p)
+        _check_target(self, p, ("square", "marker"))
         if self.lens is not None:
             self.lens.check(p + "lens.")
         self.sensor.check(p + "sensor.")
@@ -286,9 +409,11 @@ class VisionDepthConfig:
         require(self.supersample in (1, 2, 3, 4), p + "supersample", "1, 2, 3 or 4", self.supersample)
 
 
-def _check_target(cfg, p: str) -> None:
-    require(cfg.target_kind in ("square", "marker"), p + "target_kind", "square or marker", cfg.target_kind)
+def _check_target(cfg, p: str, kinds: tuple[str, ...]) -> None:
+    require(cfg.target_kind in kinds, p + "target_kind", " or ".join(kinds), cfg.target_kind)
     cfg.marker.check(p + "marker.")
+    if hasattr(cfg, "board"):
+        cfg.board.check(p + "board.")
 
 
 def target_poses(cfg: VisionDepthConfig, arm, key, depth_range) -> tuple[np.ndarray, np.ndarray]:
@@ -487,7 +612,11 @@ class VisionServoConfig:
       strip_frames: camera frames in the image strip (``strip.png``).
       video: write ``camera.mp4`` (every frame, detected and desired vertices drawn).
       video_scale: the video's size relative to the camera image.
-      target_kind, marker: the target, as :class:`VisionDepthConfig`'s.
+      target_kind, marker: the target, as :class:`VisionDepthConfig`'s, or
+        ``board``: the marker board ``board`` (:class:`BoardTargetConfig`),
+        servoed on all its corners; then ``compare_mjx`` must be false (the
+        batched MJX scenarios servo on a face's four vertices).
+      board: the board, used when ``target_kind`` is ``board``.
     """
 
     scenario: RunConfig = RunConfig(compare_rules=False)
@@ -500,10 +629,17 @@ class VisionServoConfig:
     video_scale: float = 0.5
     target_kind: TargetKind = "square"
     marker: MarkerTargetConfig = MarkerTargetConfig()
+    board: BoardTargetConfig = BoardTargetConfig()
 
     def check(self, prefix: str = "") -> None:
         p = prefix
-        _check_target(self, p)
+        _check_target(self, p, ("square", "marker", "board"))
+        require(
+            not (self.target_kind == "board" and self.compare_mjx),
+            p + "compare_mjx",
+            "false with target_kind board (the batched MJX scenarios servo on a face's four vertices)",
+            self.compare_mjx,
+        )
         self.scenario.check(p + "scenario.")
         require(
             self.scenario.target == "square",
@@ -556,17 +692,19 @@ def servo_from_images(
     n = settings.steps_per_frame(arm.dt)
     frame_dt = n * arm.dt
     frames = sc_cfg.frames(arm)
-    p_w = np.asarray(Pose(episode.R_w_o, episode.t_w_o) @ sc.target.p_o)
+    board = cfg.target_kind == "board"
+    p_o = jnp.asarray(cfg.board.points()) if board else sc.target.p_o
+    p_w = np.asarray(Pose(episode.R_w_o, episode.t_w_o) @ p_o)
     d = mujoco.MjData(m)
     eye = arm.eye_site
 
     def true_points():
-        """Kinematics of ``d`` (for the Jacobian too) and the vertices in the true camera frame (4, 3)."""
+        """Kinematics of ``d`` (for the Jacobian too) and the target's points in the true camera frame (n, 3)."""
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         return np.asarray(world_to_camera(_c_camera_pose(d, eye), jnp.asarray(p_w)))
 
-    detect = target_detector(episode.camera_model, cfg.target_kind, cfg.detector, cfg.marker)
+    detect = target_detector(episode.camera_model, cfg.target_kind, cfg.detector, cfg.marker, cfg.board)
     sensed = [0]  # frames through the sensor so far (each its own noise)
 
     def sense(image, motion=None):
@@ -580,7 +718,7 @@ def servo_from_images(
         return image, detect(image, reference=reference), p_c
 
     q_star = np.asarray(sc.q_star, np.float64)
-    image, det_star, _ = view(q_star, np.asarray(episode.uv_star))
+    image, det_star, p_c_star = view(q_star, np.asarray(episode.uv_star))
     if not det_star.ok:
         raise ConfigError(
             "scenario.desired_depth",
@@ -588,6 +726,11 @@ def servo_from_images(
             det_star.reason,
         )
     uv_star_projected = np.asarray(episode.uv_star)
+    if board:  # the board's points, their true desired depths and projection
+        episode = episode._replace(face_model=PlanarPoints(p_o), z_star=jnp.asarray(p_c_star[:, 2]))
+        uv_star_projected = np.asarray(project(episode.camera_model, jnp.asarray(p_c_star)))
+        if sc_cfg.rounding:
+            uv_star_projected = np.round(uv_star_projected)
     episode = episode._replace(uv_star=jnp.asarray(det_star.uv))
 
     q0 = np.asarray(episode.q0, np.float64)
@@ -627,7 +770,7 @@ def servo_from_images(
             qd_ref, v_c, z_est = np.asarray(qd_ref), np.asarray(out.v_c), np.asarray(out.z_est)
             uv_prev = det.uv
         else:
-            qd_ref, v_c, z_est = np.zeros(m.nv), np.zeros(6), np.full(4, np.nan)
+            qd_ref, v_c, z_est = np.zeros(m.nv), np.zeros(6), np.full(len(p_w), np.nan)
         td = time.perf_counter()
         for name, v in (
             ("t", k * frame_dt),

@@ -32,7 +32,8 @@ import jax.numpy as jnp
 
 from jaxservo._checks import check_shape
 from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
-from jaxservo.depth import depth_from_face
+from jaxservo.depth import DepthResult, depth_from_face, depth_from_plane
+from jaxservo.geometry import PlanarPoints
 from jaxservo.ibvs import (
     ControllerFactory,
     depths_of,
@@ -127,22 +128,28 @@ class VisionSettings(NamedTuple):
 class Measurement(NamedTuple):
     """One image of the target's four vertices."""
 
-    uv: Array  # (4, 2) measured pixels (rounded and noisy as the episode says)
-    uv_exact: Array  # (4, 2) the exact projection [px]
-    z_true: Array  # (4,) true depths [m]
+    uv: Array  # (n, 2) measured pixels (rounded and noisy as the episode says); n = 4 for a face
+    uv_exact: Array  # (n, 2) the exact projection [px]
+    z_true: Array  # (n,) true depths [m]
     visible: Array  # () all four vertices inside the image (in front, for normalized coordinates)
 
 
 def check_episode(where: str, episode) -> None:
     """Trace-time shape checks of an :class:`Episode` (or
-    :class:`jaxservo.ArmEpisode`): poses (3, 3) and (3,), ``uv_star`` (4, 2),
-    ``z_star`` (4,), ``interaction`` and ``depth_source`` (); the optional fields where given."""
+    :class:`jaxservo.ArmEpisode`): poses (3, 3) and (3,), ``uv_star`` (n, 2),
+    ``z_star`` (n,) with ``n = 4`` (a face) or the points of a
+    :class:`jaxservo.geometry.PlanarPoints` ``face_model``, ``interaction`` and
+    ``depth_source`` (); the optional fields where given."""
     for name in ("R_w_c", "R_w_o", "R_c_m", "R_f_c_model"):
         check_shape(where, f"episode.{name}", getattr(episode, name, None), (3, 3))
     for name in ("t_w_c", "t_w_o", "t_c_m", "t_f_c_model"):
         check_shape(where, f"episode.{name}", getattr(episode, name, None), (3,))
-    check_shape(where, "episode.uv_star", episode.uv_star, (4, 2))
-    check_shape(where, "episode.z_star", episode.z_star, (4,))
+    n = 4
+    model = getattr(episode, "face_model", None)
+    if isinstance(model, PlanarPoints):
+        n = check_shape(where, "episode.face_model.p_o", model.p_o, (None, 3))[0]
+    check_shape(where, "episode.uv_star", episode.uv_star, (n, 2))
+    check_shape(where, "episode.z_star", episode.z_star, (n,))
     check_shape(where, "episode.interaction", episode.interaction, ())
     check_shape(where, "episode.depth_source", episode.depth_source, ())
 
@@ -162,8 +169,8 @@ def measure(camera: Camera | None, p_w: Array, T_w_c: Pose, episode, key: Array)
 
 def pixel_error(uv: Array, uv_star: Array) -> Array:
     """Largest vertex distance ``max_i |uv_i - uv*_i|`` [px] over the last-but-one
-    axis (``uv`` (..., 4, 2), ``uv_star`` (4, 2))."""
-    d = uv - jnp.reshape(uv_star, (1,) * (jnp.ndim(uv) - 2) + (4, 2))
+    axis (``uv`` (..., n, 2), ``uv_star`` (n, 2))."""
+    d = uv - jnp.reshape(uv_star, (1,) * (jnp.ndim(uv) - 2) + jnp.shape(uv_star))
     return jnp.max(jnp.sqrt(jnp.sum(d * d, axis=-1)), axis=-1)
 
 
@@ -180,9 +187,9 @@ class VisionState(NamedTuple):
     """The vision law's state between frames."""
 
     ctrl: Any  # the controller's state
-    uv_held: Array  # (4, 2) the previous frame's image (for the one-frame latency)
-    z_held: Array  # (4,) its true depths [m]
-    L_first: Array  # (8, 6) the first frame's L(s, Z) (the ``constant`` form)
+    uv_held: Array  # (n, 2) the previous frame's image (for the one-frame latency)
+    z_held: Array  # (n,) its true depths [m]
+    L_first: Array  # (2n, 6) the first frame's L(s, Z) (the ``constant`` form)
     done: Array  # () bool, the feature error fell below the threshold
 
 
@@ -191,8 +198,8 @@ class LawOutput(NamedTuple):
 
     v_c: Array  # (6,) commanded camera twist (camera frame) [m/s, rad/s]
     feature_error: Array  # () squared feature error |e|^2 of this frame's image
-    z_est: Array  # (4,) depths used where the estimate is (the estimate, or z_star) [m]
-    z_true: Array  # (4,) true depths of the image the law used [m]
+    z_est: Array  # (n,) depths used where the estimate is (the estimate, or z_star) [m]
+    z_true: Array  # (n,) true depths of the image the law used [m]
     z_valid: Array  # () the depth solver's valid flag
 
 
@@ -253,8 +260,8 @@ def _materialize(z: Array, valid: Array) -> tuple[Array, Array]:
 
 
 def feature_error(camera: Camera, uv: Array, uv_star: Array) -> Array:
-    """``e = s - s*`` (8,): the normalized-coordinate difference of the pixels
-    ``uv`` and ``uv_star`` (4, 2), so that equal pixels give exactly zero.
+    """``e = s - s*`` (2n,): the normalized-coordinate difference of the pixels
+    ``uv`` and ``uv_star`` (n, 2), so that equal pixels give exactly zero.
 
     Pinhole: ``(uv - uv*) / f`` (``normalize(uv) - normalize(uv*)`` can differ by
     an ulp wherever XLA evaluates the two normalizations in different kernels).
@@ -269,6 +276,16 @@ def feature_error(camera: Camera, uv: Array, uv_star: Array) -> Array:
     return jnp.where(same, lin, normalize(camera, uv) - xy_star).reshape(-1)
 
 
+def target_depths(camera: Camera, uv: Array, model, depth_method: str) -> DepthResult:
+    """The controller's depth estimate of the target's points ``uv`` (n, 2): a
+    face's four vertices (:class:`jaxservo.Rectangle`, :func:`jaxservo.depth_from_face`
+    with ``depth_method``) or a board's ``n`` points (:class:`jaxservo.geometry.PlanarPoints`,
+    :func:`jaxservo.depth_from_plane`; ``depth_method`` does not apply)."""
+    if isinstance(model, PlanarPoints):
+        return depth_from_plane(camera, uv, model)
+    return depth_from_face(camera, uv, model, method=depth_method)
+
+
 def _model(episode) -> tuple[Camera, Array, Array]:
     cam = episode.camera_model
     z_const = jnp.mean(episode.z_star) if episode.z_const is None else episode.z_const
@@ -276,10 +293,10 @@ def _model(episode) -> tuple[Camera, Array, Array]:
 
 
 def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: Array | None):
-    """``(e (8,), L_hat (8, 6), L(s, Z) (8, 6), z_est (4,), valid)`` of an image under
-    the controller's model."""
+    """``(e (2n,), L_hat (2n, 6), L(s, Z) (2n, 6), z_est (n,), valid)`` of an image
+    of ``n`` points under the controller's model."""
     cam, xy_star, z_const = _model(episode)
-    est = depth_from_face(cam, uv, episode.face_model, method=settings.depth_method)
+    est = target_depths(cam, uv, episode.face_model, settings.depth_method)
     # Materialize the depths once: fused into their consumers (every entry of
     # every L below), XLA recomputes the solver's last stages per entry.
     z_est, valid = _materialize(jnp.where(est.valid, est.z, episode.z_star), est.valid)
@@ -291,8 +308,8 @@ def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: A
 
 
 def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:
-    """The law's state from the first frame's image ``uv0`` (4, 2) and true depths
-    ``z0`` (4,): the controller starts from it (so that with the continuity term
+    """The law's state from the first frame's image ``uv0`` (n, 2) and true depths
+    ``z0`` (n,): the controller starts from it (so that with the continuity term
     the first twist is exactly zero), and the ``constant`` form keeps its ``L``."""
     e, L_hat, L0, _, _ = _law(episode, settings, uv0, z0, None)
     ctrl = make_controller(episode.gain, settings, episode.mu)
@@ -302,8 +319,8 @@ def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> Vis
 def vision_step(
     episode, settings: VisionSettings, state: VisionState, uv: Array, z_true: Array, dt: float
 ) -> tuple[LawOutput, VisionState]:
-    """One frame of the law from this frame's image ``uv`` (4, 2) and its true depths
-    ``z_true`` (4,); ``dt`` [s] is the frame period. With ``episode.latency`` the
+    """One frame of the law from this frame's image ``uv`` (n, 2) and its true depths
+    ``z_true`` (n,); ``dt`` [s] is the frame period. With ``episode.latency`` the
     controller acts on the previous frame's image. The twist is zero once the
     squared feature error of this frame's image falls below ``settings.threshold``."""
     latency = jnp.zeros((), bool) if episode.latency is None else episode.latency

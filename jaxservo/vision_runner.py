@@ -8,7 +8,8 @@ and labelled, the projected truth crossed). ``servo`` writes ``config.yaml``,
 with the detected and desired vertices), ``camera.mp4`` (every frame) and
 ``images_vs_mjx.png``.
 
-Both render the config's target (``target_kind``): the shipped MJCF's square, or
+Both render the config's target (``target_kind``): the shipped MJCF's square, the
+(servo only) marker board printed on the target, or
 the fiducial marker printed on it (:func:`jaxservo.vision.target_model`).
 """
 
@@ -76,7 +77,11 @@ def run_servo_job(
     tiles = []
     video = None
     m = target_model(
-        cfg.target_kind, cfg.marker, joint_limits=cfg.scenario.joint_limits, timestep=cfg.scenario.physics_dt
+        cfg.target_kind,
+        cfg.marker,
+        cfg.board,
+        joint_limits=cfg.scenario.joint_limits,
+        timestep=cfg.scenario.physics_dt,
     )
 
     def on_frame(k, image, det, uv_star):

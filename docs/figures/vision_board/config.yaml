@@ -1,0 +1,119 @@
+scenario:
+  target: square
+  desired_depth: 0.3
+  desired_tilt_deg:
+  - 0.0
+  - 0.0
+  desired_roll_deg: 0.0
+  initial_offset:
+  - 0.03
+  - -0.02
+  - -0.15
+  initial_rotation_deg:
+  - 4.0
+  - -6.0
+  - 30.0
+  duration: 20.0
+  camera_rate: 30.0
+  physics_dt: 0.001
+  latency_frames: 0
+  interaction: paper
+  depth_source: estimated
+  depth_rule: null
+  depth_method: paper
+  rounding: true
+  noise_px: 0.0
+  z_const: 0.3
+  gain:
+    l0: 0.5
+    linf: 0.5
+    l0_slope: 0.0
+  kp:
+  - 200.0
+  - 200.0
+  - 100.0
+  - 20.0
+  - 20.0
+  - 20.0
+  ki:
+  - 2000.0
+  - 2000.0
+  - 1000.0
+  - 200.0
+  - 200.0
+  - 200.0
+  v_max: 0.25
+  w_max_deg: 30.0
+  continuity_rate: null
+  settle_px: 1.0
+  joint_limits: false
+  compare_rules: false
+  lens: null
+  calibration: null
+  calibration_method: ANDREFF
+  seed: 0
+  dtype: float64
+detector:
+  min_area_px: 200.0
+  border_px: 3.0
+  min_contrast: 40.0
+  band_px: 4.0
+  edge_margin: 0.15
+  max_line_rms_px: 0.35
+  max_corner_shift_px: 3.0
+  marker_fraction: 0.45
+  marker_radius_fraction: 0.075
+  gamma: 1.0
+  saturation: 255.0
+supersample: 2
+sensor:
+  exposure: 1.0
+  defocus_px: 0.0
+  blur_sigma_px: 0.0
+  exposure_time_s: 0.0
+  full_well_e: 0.0
+  read_noise_e: 0.0
+  gamma: 1.0
+  jpeg_quality: 0
+  seed: 0
+compare_mjx: false
+strip_frames: 8
+video: true
+video_scale: 0.5
+target_kind: board
+marker:
+  id: 0
+  texels_per_cell: 16
+  detector:
+    dictionary: DICT_APRILTAG_36h11
+    border_bits: 1
+    opencv_refinement: none
+    refine: true
+    min_side_px: 24.0
+    min_contrast: 40.0
+    band_px: 4.0
+    edge_margin: 0.15
+    quiet_zone: 2.0
+    max_line_rms_px: 0.35
+    max_corner_shift_px: 3.0
+    gamma: 1.0
+board:
+  columns: 2
+  rows: 2
+  marker_mm: 10.0
+  separation_mm: 5.0
+  first_id: 0
+  texels_per_cell: 16
+  detector:
+    dictionary: DICT_APRILTAG_36h11
+    border_bits: 1
+    opencv_refinement: none
+    refine: true
+    min_side_px: 24.0
+    min_contrast: 40.0
+    band_px: 4.0
+    edge_margin: 0.15
+    quiet_zone: 2.0
+    max_line_rms_px: 0.35
+    max_corner_shift_px: 3.0
+    gamma: 1.0
