@@ -4,7 +4,8 @@
 # each of the PI loop's kp and ki (log-parameterised, 3 parameters) by
 # reverse-mode gradients through the whole episode (per-frame remat), then a
 # 5 x 5 x 5 grid over the same parameters (a factor 4 either way) on the same
-# scenarios is the baseline, and both run on 16 held-out poses.
+# scenarios, random search and CMA-ES (at the gradient's measured compute) are
+# the baselines, and all run on 16 held-out poses.
 #   jaxservo tune configs/tune.yaml      (run again to resume)
 name: tune
 backend: arm
@@ -31,6 +32,7 @@ poses:
   attempts: 4
 train_episodes: 16
 heldout_episodes: 16
+heldout_every: 0          # > 0: held-out loss every N steps, tuned gains chosen on it
 gain_form: constant
 tune_pi: scale
 loss:
@@ -41,4 +43,8 @@ loss:
 optimizer: {name: adam, learning_rate: 0.15, steps: 25, schedule: cosine, final_fraction: 0.1, clip_norm: null}
 gradient: reverse
 grid: {points: 5, span: 4.0, batch: 8}
+# Random search and CMA-ES get the compute the gradient method spent, measured in
+# forward-episode equivalents in the same run; a population of 8 (the grid's
+# batch) shares the grid's compiled forward program.
+baselines: {random_search: true, cma: true, cma_sigma0: 0.5, cma_popsize: 8, seed: 0}
 seed: 0

@@ -56,6 +56,7 @@ from jaxservo.depth import (
     DepthResult,
     TwoTripletResult,
     depth_from_face,
+    depth_from_plane,
     depth_from_triplet,
     newton_triplet,
     refine_face,
@@ -81,6 +82,7 @@ from jaxservo.geometry import (
     TRIPLET_123,
     TRIPLET_124,
     Cuboid,
+    PlanarPoints,
     Rectangle,
     Target,
     pair_distances,
@@ -134,13 +136,14 @@ from jaxservo.stats import (
     interval_yerr,
     wilson_interval,
 )
-from jaxservo.study import PoseSampling, StudyConfig, episode_metrics
+from jaxservo.study import DesignConfig, DesignFactors, PoseSampling, StudyConfig, episode_metrics
 from jaxservo.study_runner import StudyError, load_study, run_study
 from jaxservo.synthetic import square_image
 from jaxservo.transforms import Pose, se3_exp, so3_exp, so3_log, transform_points, world_to_camera
-from jaxservo.tune import LossConfig, TuneConfig, episode_loss, loss_and_grad
+from jaxservo.tune import BaselineConfig, LossConfig, TuneConfig, episode_loss, loss_and_grad
 from jaxservo.tune_runner import TuneError, load_tune, run_tune
 from jaxservo.vision import (
+    BoardTargetConfig,
     LensDetector,
     MarkerTargetConfig,
     VisionDepthConfig,
@@ -158,8 +161,10 @@ __all__ = [
     "ArmHistory",
     "ArmRollout",
     "ArmSettings",
+    "BaselineConfig",
     "Board",
     "BoardDetection",
+    "BoardTargetConfig",
     "CalibrateConfig",
     "CalibrationError",
     "Camera",
@@ -171,6 +176,8 @@ __all__ = [
     "DEPTH_RULES",
     "DEPTH_SOURCES",
     "DepthResult",
+    "DesignConfig",
+    "DesignFactors",
     "Detection",
     "DetectorConfig",
     "Distortion",
@@ -189,6 +196,7 @@ __all__ = [
     "MarkerTargetConfig",
     "PIGains",
     "PIState",
+    "PlanarPoints",
     "Pose",
     "PoseSampling",
     "Rectangle",
@@ -224,6 +232,7 @@ __all__ = [
     "constant_gain",
     "denormalize",
     "depth_from_face",
+    "depth_from_plane",
     "depth_from_triplet",
     "depths_of",
     "detect_board",

@@ -143,19 +143,24 @@ def _study(cfg, out: Path, args) -> dict:
 
     from jaxservo.study_runner import run_study
 
+    if cfg.design is not None:
+        d = cfg.design
+        what = f"a {d.method} design of {len(d.factors.bounds())} factors, {d.samples} samples"
+    else:
+        what = f"{len(cfg.conditions)} conditions x {cfg.episodes_per_condition}"
     print(
-        f"study {cfg.name}: {cfg.n_episodes} episodes ({len(cfg.conditions)} conditions x"
-        f" {cfg.episodes_per_condition}) on the {cfg.backend} backend, {len(jax.local_devices())} device(s)"
-        f" x {jax.process_count()} process(es)",
+        f"study {cfg.name}: {cfg.n_episodes} episodes ({what}) on the {cfg.backend} backend,"
+        f" {len(jax.local_devices())} device(s) x {jax.process_count()} process(es)",
         flush=True,
     )
     summary = run_study(cfg, out, progress=not args.no_progress)
     if summary is None:  # not process 0
         return {"text": "", "figures": [], "files": {}}
+    table = "indices" if cfg.design is not None else "summary"
     return {
         "text": summary["text"],
         "figures": summary["figures"],
-        "files": {"episodes": out / "episodes.parquet", "summary": out / "summary.csv"},
+        "files": {"episodes": out / "episodes.parquet", table: out / f"{table}.csv"},
     }
 
 

@@ -110,6 +110,17 @@ def arm_figures(history, uv_star: np.ndarray, image_size: tuple[int, int], out: 
 #: The files :func:`study_figures` writes, in order.
 STUDY_FIGURES = ("success_vs_noise.png", "depth_error.png", "settling_times.png")
 
+#: Relative depth errors below this are float round-off (an exact solve from
+#: exact, real-valued pixels gives about 1e-13): drawn clipped to it, on a
+#: marked "round-off" band, so that the log axis starts at a meaningful value.
+DEPTH_ERROR_FLOOR = 1e-9
+
+#: One marker per rule (``interaction/depth_source``), and one line style; the
+#: rounding mode is the marker fill (integer pixels: filled, real: hollow) and
+#: a small horizontal offset.
+RULE_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">", "h", "p")
+RULE_LINESTYLES = ("-", "--", ":", "-.")
+
 
 def _pooled_success(df, by: list[str]):
     """Success rate and 95 % Wilson interval of the valid starts, pooled over the
@@ -141,104 +152,310 @@ def _pixels(rnd) -> str:
     return "integer" if rnd else "real"
 
 
-def build_study_figures(df) -> dict:
+def _rule_styles(rules) -> dict:
+    """``rule -> (marker, linestyle)``, distinct for up to 48 rules (markers cycle
+    first, then line styles)."""
+    m, ls = len(RULE_MARKERS), len(RULE_LINESTYLES)
+    return {r: (RULE_MARKERS[i % m], RULE_LINESTYLES[(i // m + i) % ls]) for i, r in enumerate(sorted(rules))}
+
+
+def _with_rule(df):
+    return df.assign(rule=df["interaction"].astype(str) + "/" + df["depth_source"].astype(str))
+
+
+def success_series(df) -> list[dict]:
+    """The series of the success-against-noise figure, one per (rule, rounding),
+    as drawn: ``rule``, ``rounding``, ``label``, ``noise`` (the noise levels),
+    ``x`` (the plotted positions: ``noise`` plus the series' offset),
+    ``offset``, ``rate``, ``lo``, ``hi`` (95 % Wilson interval), ``k``, ``n``,
+    ``marker``, ``linestyle``, ``fillstyle``.
+
+    Every series is shifted by its own small offset (about 1.5 % of the noise
+    range apart, centred on the true level), so that curves with equal rates
+    stay visible side by side."""
+    df = _with_rule(df)
+    g = _pooled_success(df, ["rule", "rounding", "noise_px"])
+    if not len(g):
+        return []
+    styles = _rule_styles(g["rule"].unique())
+    levels = np.unique(g["noise_px"].to_numpy(np.float64))
+    span = float(levels.max() - levels.min()) if levels.size > 1 else max(float(levels.max()), 1.0)
+    keys = list(g.groupby(["rule", "rounding"], sort=True).groups)
+    step = 0.015 * span
+    series = []
+    for j, ((rule, rnd), h) in enumerate(g.groupby(["rule", "rounding"], sort=True)):
+        offset = (j - 0.5 * (len(keys) - 1)) * step
+        noise = h["noise_px"].to_numpy(np.float64)
+        marker, ls = styles[rule]
+        series.append(
+            {
+                "rule": rule,
+                "rounding": bool(rnd),
+                "label": f"{rule}, {_pixels(rnd)} pixels",
+                "noise": noise,
+                "offset": offset,
+                "x": noise + offset,
+                "rate": h["rate"].to_numpy(np.float64),
+                "lo": h["lo"].to_numpy(np.float64),
+                "hi": h["hi"].to_numpy(np.float64),
+                "k": h["sum"].to_numpy(np.int64),
+                "n": h["count"].to_numpy(np.int64),
+                "marker": marker,
+                "linestyle": ls,
+                "fillstyle": "full" if rnd else "none",
+            }
+        )
+    return series
+
+
+def depth_error_data(df, floor: float = DEPTH_ERROR_FLOOR) -> dict:
+    """The data of the depth-error figure, relative errors clipped below to
+    ``floor`` (:data:`DEPTH_ERROR_FLOOR`; values under it, exact solves of 0
+    included, are round-off).
+
+    Returns ``floor`` and, for ``"first"`` (median first-image error per depth
+    bin) and ``"rms"`` (each episode's rms error), one dict per (noise,
+    rounding) group: ``noise``, ``rounding``, ``label``, ``x``, ``y`` (the
+    clipped values, in %), ``n`` (episodes with a finite error), ``n_floor``
+    (those below the floor). Episodes without a valid start, or with a NaN or
+    infinite error or depth, are left out."""
+    valid = df[df["start_ok"].astype(bool)]
+    out = {"floor": floor, "first": [], "rms": []}
+
+    def usable(c):
+        return valid[np.isfinite(valid[c]) & (valid[c] >= 0) & np.isfinite(valid["initial_depth_m"])]
+
+    ok = usable("depth_error_first")
+    z = ok["initial_depth_m"].to_numpy(np.float64)
+    edges = np.linspace(z.min(), z.max() + 1e-9, 9) if len(z) else np.linspace(0, 1, 9)
+    for (noise, rnd), h in ok.groupby(["noise_px", "rounding"], sort=True):
+        e = h["depth_error_first"].to_numpy(np.float64)
+        b = np.digitize(h["initial_depth_m"].to_numpy(np.float64), edges) - 1
+        med = np.array([np.median(e[b == i]) if np.any(b == i) else np.nan for i in range(len(edges) - 1)])
+        out["first"].append(
+            {
+                "noise": float(noise),
+                "rounding": bool(rnd),
+                "label": f"sigma {noise:g} px, {_pixels(rnd)}",
+                "x": 0.5 * (edges[1:] + edges[:-1]),
+                "y": 100 * np.maximum(med, floor),
+                "n": len(e),
+                "n_floor": int(np.sum(e < floor)),
+            }
+        )
+    for (noise, rnd), h in usable("depth_error_rms").groupby(["noise_px", "rounding"], sort=True):
+        e = h["depth_error_rms"].to_numpy(np.float64)
+        out["rms"].append(
+            {
+                "noise": float(noise),
+                "rounding": bool(rnd),
+                "label": f"sigma {noise:g} px, {_pixels(rnd)}",
+                "x": h["initial_depth_m"].to_numpy(np.float64),
+                "y": 100 * np.maximum(e, floor),
+                "n": len(e),
+                "n_floor": int(np.sum(e < floor)),
+            }
+        )
+    return out
+
+
+def settling_data(df, horizon: float | None = None) -> list[dict]:
+    """The settling times per rule, censored episodes apart: one dict per rule
+    with ``rule``, ``n`` (valid starts), ``times`` (sorted settling times of the
+    episodes that settled), ``censored`` (valid starts that never settled: not
+    converged, an infinite time, or a time at or past ``horizon`` when given),
+    ``unknown`` (converged with a NaN time: in neither), ``t`` and ``fraction``
+    (the fraction of the ``n`` episodes settled by time ``t``: a step function
+    from 0 that ends at ``len(times) / n``, not at 1, when some are censored;
+    with every episode followed to the horizon this is the Kaplan-Meier
+    estimate)."""
+    valid = _with_rule(df[df["start_ok"].astype(bool)])
+    out = []
+    for rule, h in valid.groupby("rule", sort=True):
+        t = h["settling_time_s"].to_numpy(np.float64, na_value=np.nan)
+        conv = h["converged"].to_numpy(bool)
+        settled = conv & np.isfinite(t)
+        if horizon is not None:
+            settled &= t < horizon
+        unknown = conv & np.isnan(t)
+        times = np.sort(t[settled])
+        n = len(h)
+        out.append(
+            {
+                "rule": rule,
+                "n": n,
+                "times": times,
+                "censored": int(np.sum(~settled & ~unknown)),
+                "unknown": int(np.sum(unknown)),
+                "t": np.concatenate([[0.0], times]),
+                "fraction": np.arange(times.size + 1) / n,
+            }
+        )
+    return out
+
+
+def build_study_figures(df, horizon: float | None = None) -> dict:
     """The figures of :func:`study_figures` as :class:`matplotlib.figure.Figure`
     objects, by file name (:data:`STUDY_FIGURES`), unsaved. Panels with nothing to
-    plot say so in a text (e.g. "no converged episode") instead of a legend."""
+    plot say so in a text (e.g. "no converged episode") instead of a legend.
+    ``horizon``: the episodes' duration [s] (settling times at or past it are
+    censored); the data drawn come from :func:`success_series`,
+    :func:`depth_error_data` and :func:`settling_data`."""
     from matplotlib.figure import Figure
 
     figs = {}
-    styles = {True: "-", False: "--"}
-    df = df.assign(rule=df["interaction"].astype(str) + "/" + df["depth_source"].astype(str))
-    valid = df[df["start_ok"].astype(bool)]
 
-    fig = Figure(figsize=(6.4, 4.2))
+    fig = Figure(figsize=(6.8, 4.4))
     ax = fig.subplots()
-    g = _pooled_success(df, ["rule", "rounding", "noise_px"])
-    for (rule, rnd), h in g.groupby(["rule", "rounding"], sort=True):
+    series = success_series(df)
+    for s in series:
         ax.errorbar(
-            h["noise_px"],
-            h["rate"],
-            yerr=interval_yerr(h["rate"], h["lo"], h["hi"]),
+            s["x"],
+            s["rate"],
+            yerr=interval_yerr(s["rate"], s["lo"], s["hi"]),
             capsize=3,
-            marker="o",
-            ls=styles[bool(rnd)],
-            label=f"{rule}, {_pixels(rnd)} pixels",
+            marker=s["marker"],
+            ls=s["linestyle"],
+            fillstyle=s["fillstyle"],
+            ms=6,
+            lw=1.2,
+            label=s["label"],
         )
+    if series:
+        ax.set_xticks(np.unique(np.concatenate([s["noise"] for s in series])))
     ax.set(xlabel="pixel noise sigma [px]", ylabel="success rate (95 % Wilson CI)", ylim=(-0.02, 1.02))
-    ax.set_title("Convergence against pixel noise")
+    ax.set_title("Convergence against pixel noise (series offset sideways)", fontsize=10)
     _legend_or_note(ax, "no valid start", fontsize=7)
-    if len(g) and g["sum"].sum() == 0:
+    if series and sum(int(s["k"].sum()) for s in series) == 0:
         _note(ax, "no episode converged")
     ax.grid(alpha=0.3)
     figs[STUDY_FIGURES[0]] = fig
 
-    fig = Figure(figsize=(10, 4.2))
+    fig = Figure(figsize=(10, 4.4))
     axes = fig.subplots(1, 2)
-    # Log axes: only positive finite errors can be drawn (an exact solve is 0).
-    positive = lambda c: np.isfinite(valid[c]) & (valid[c] > 0) & np.isfinite(valid["initial_depth_m"])  # noqa: E731
-    ok = valid[positive("depth_error_first")]
-    z = ok["initial_depth_m"].to_numpy(np.float64)
-    edges = np.linspace(z.min(), z.max() + 1e-9, 9) if len(z) else np.linspace(0, 1, 9)
-    for (noise, rnd), h in ok.groupby(["noise_px", "rounding"], sort=True):
-        b = np.digitize(h["initial_depth_m"], edges) - 1
-        med = [
-            np.median(h["depth_error_first"].to_numpy()[b == i]) * 100 if np.any(b == i) else np.nan
-            for i in range(len(edges) - 1)
-        ]
-        axes[0].plot(
-            0.5 * (edges[1:] + edges[:-1]),
-            med,
-            marker="o",
-            ls=styles[bool(rnd)],
-            label=f"sigma {noise:g} px, {_pixels(rnd)}",
-        )
-    axes[0].set(xlabel="true depth of the first image [m]", ylabel="median |z_est - z| / z [%]", yscale="log")
-    axes[0].set_title("Single-image depth error against depth")
-    _legend_or_note(axes[0], "no valid, non-zero first-image depth error", fontsize=7)
-    axes[0].grid(alpha=0.3, which="both")
-    rms = valid[positive("depth_error_rms")]
-    for (noise, rnd), h in rms.groupby(["noise_px", "rounding"], sort=True):
-        axes[1].scatter(
-            h["initial_depth_m"],
-            h["depth_error_rms"] * 100,
-            s=4,
-            alpha=0.4,
-            label=f"sigma {noise:g} px, {_pixels(rnd)}",
-        )
-    axes[1].set(
-        xlabel="true depth of the first image [m]",
-        ylabel="rms |z_est - z| / z over the episode [%]",
-        yscale="log",
-    )
-    axes[1].set_title("Depth error over each episode")
-    _legend_or_note(axes[1], "no valid, non-zero depth error", fontsize=7, markerscale=3)
-    axes[1].grid(alpha=0.3, which="both")
+    d = depth_error_data(df)
+    floor = 100 * d["floor"]
+    styles = {True: "-", False: "--"}
+    for ax, key, empty in (
+        (axes[0], "first", "no valid, non-zero first-image depth error"),
+        (axes[1], "rms", "no valid, non-zero depth error"),
+    ):
+        for s in d[key]:
+            label = s["label"] + (f" ({s['n_floor']} of {s['n']} at round-off)" if s["n_floor"] else "")
+            if key == "first":
+                ax.plot(s["x"], s["y"], marker="o", ls=styles[s["rounding"]], label=label)
+            else:
+                ax.scatter(s["x"], s["y"], s=4, alpha=0.4, label=label)
+        ys = np.concatenate([s["y"] for s in d[key]]) if d[key] else np.empty(0)
+        ys = ys[np.isfinite(ys)]
+        on_floor = any(s["n_floor"] for s in d[key])
+        if on_floor:  # the round-off band, only where values lie on it
+            ax.axhspan(floor / 3, floor, color="0.85", zorder=0)
+            ax.axhline(floor, color="0.4", lw=0.8, ls=":")
+            ax.text(
+                0.01, floor, f" round-off: < {floor:g} % (exact pixels)", transform=ax.get_yaxis_transform(),
+                va="bottom", fontsize=7, color="0.3",
+            )  # fmt: skip
+        if ys.size:  # limits first: equal values (all on the floor) still get a range
+            lo = floor / 3 if on_floor else ys.min() / 2
+            ax.set_ylim(lo, max(2 * ys.max(), 10 * lo))
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        kw = {"fontsize": 7} if key == "first" else {"fontsize": 7, "markerscale": 3}
+        _legend_or_note(ax, empty, **kw)
+    axes[0].set(xlabel="true depth of the first image [m]", ylabel="median |z_est - z| / z [%]")
+    axes[0].set_title("Single-image depth error against depth", fontsize=10)
+    axes[1].set(xlabel="true depth of the first image [m]", ylabel="rms |z_est - z| / z over the episode [%]")
+    axes[1].set_title("Depth error over each episode", fontsize=10)
     figs[STUDY_FIGURES[1]] = fig
 
-    fig = Figure(figsize=(6.4, 4.2))
-    ax = fig.subplots()
-    conv = valid[valid["converged"].astype(bool) & np.isfinite(valid["settling_time_s"])]
-    t = conv["settling_time_s"].to_numpy(np.float64)
-    bins = np.linspace(0, t.max() if t.size and t.max() > 0 else 1.0, 31)
-    for rule, h in conv.groupby("rule", sort=True):
-        ax.hist(h["settling_time_s"], bins=bins, histtype="step", lw=1.5, label=f"{rule} (n={len(h)})")
-    ax.set(xlabel="settling time [s]", ylabel="converged episodes")
-    ax.set_title("Settling-time distributions")
-    _legend_or_note(ax, "no converged episode", fontsize=7)
-    ax.grid(alpha=0.3)
+    fig = Figure(figsize=(10, 4.4))
+    a, b = fig.subplots(1, 2)
+    sd = settling_data(df, horizon)
+    settled = [s for s in sd if s["times"].size]
+    tmax = max((float(s["times"][-1]) for s in settled), default=0.0)
+    tmax = horizon if horizon is not None else (tmax if tmax > 0 else 1.0)
+    bins = np.linspace(0, tmax, 31)
+    styles_r = _rule_styles([s["rule"] for s in sd])
+    for s in settled:
+        marker, ls = styles_r[s["rule"]]
+        label = f"{s['rule']}: not settled {s['censored']} of {s['n']}"
+        a.step(
+            np.append(s["t"], tmax),
+            np.append(s["fraction"], s["fraction"][-1]),
+            where="post",
+            ls=ls,
+            label=label,
+        )
+        b.hist(
+            s["times"],
+            bins=bins,
+            histtype="step",
+            lw=1.5,
+            ls=ls,
+            label=f"{s['rule']} (settled {s['times'].size})",
+        )
+    a.set(xlabel="time [s]", ylabel="fraction of valid starts settled", ylim=(-0.02, 1.02), xlim=(0, tmax))
+    a.set_title("Settled by time t (not settled: censored)", fontsize=10)
+    b.set(xlabel="settling time [s]", ylabel="settled episodes")
+    b.set_title("Settling times of the settled episodes", fontsize=10)
+    for ax in (a, b):
+        _legend_or_note(ax, "no converged episode", fontsize=7)
+        ax.grid(alpha=0.3)
+    if sd:
+        n, k = sum(s["n"] for s in sd), sum(s["censored"] for s in sd)
+        b.text(
+            0.98, 0.97, f"not settled: {k} of {n}", transform=b.transAxes, ha="right", va="top", fontsize=8
+        )
     figs[STUDY_FIGURES[2]] = fig
     return figs
 
 
-def study_figures(df, out: Path) -> list[Path]:
+def study_figures(df, out: Path, horizon: float | None = None) -> list[Path]:
     """The plots of a study from its episode table ``df`` (pandas): success rate
-    against noise (one curve per rule ``interaction/depth_source``, one line
-    style per rounding), first-image depth error against depth (one curve per
-    noise level) and the settling-time distributions per rule. Returns the files written
-    (:data:`STUDY_FIGURES`, in ``out``); see :func:`build_study_figures`."""
+    against noise (one marker and line style per rule ``interaction/depth_source``,
+    filled or hollow per rounding, each series offset sideways), first-image
+    depth error against depth (one curve per noise level, round-off marked) and
+    the settling times per rule (fraction settled by time, censored episodes
+    counted apart). Returns the files written (:data:`STUDY_FIGURES`, in
+    ``out``); see :func:`build_study_figures`."""
     out = Path(out)
-    return [_save(fig, out / name) for name, fig in build_study_figures(df).items()]
+    return [_save(fig, out / name) for name, fig in build_study_figures(df, horizon).items()]
+
+
+def sensitivity_figure(indices: dict[str, dict], path: str | Path) -> Path:
+    """A bar figure of a design's sensitivity indices (output name ->
+    :func:`jaxservo.gsa.analyze` result): one panel per output, bars per factor
+    with their bootstrap intervals, S1 and ST (Sobol') or mu* and sigma (Morris);
+    written to ``path`` (PNG). Outputs whose indices are NaN say why."""
+    from matplotlib.figure import Figure
+
+    n = len(indices)
+    cols = min(n, 2)
+    rows = -(-n // cols)
+    fig = Figure(figsize=(6.0 * cols, 3.4 * rows))
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax, (output, r) in zip(axes, indices.items(), strict=False):
+        pairs = [("S1", "S1_conf"), ("ST", "ST_conf")] if "S1" in r else [
+            ("mu_star", "mu_star_conf"), ("sigma", "sigma_conf")
+        ]  # fmt: skip
+        x = np.arange(len(r["names"]))
+        ax.set_xticks(x, r["names"], rotation=20, fontsize=8)
+        ax.set_title(output, fontsize=9)
+        if r["note"]:  # NaN indices: nothing to draw
+            _note(ax, r["note"])
+            continue
+        w = 0.38
+        for k, (name, conf) in enumerate(pairs):
+            ax.bar(x + (k - 0.5) * w, r[name], w, yerr=r[conf], capsize=3, label=name.replace("_star", "*"))
+        ax.set_ylabel("index" if "S1" in r else f"[{output}] per factor range", fontsize=8)
+        ax.axhline(0, color="0.3", lw=0.6)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7)
+    for ax in axes[n:]:
+        ax.set_axis_off()
+    fig.suptitle("Sensitivity indices (bars: bootstrap confidence intervals)", fontsize=10)
+    return _save(fig, Path(path))
 
 
 def tune_figures(losses, initial: float, grid_best: float | None, out: str | Path) -> list[Path]:
@@ -273,25 +490,25 @@ _VERTEX_BGR = ((180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214))
 def camera_overlay(
     image: np.ndarray, uv: np.ndarray | None, uv_star: np.ndarray, text: str = ""
 ) -> np.ndarray:
-    """A BGR copy of the RGB ``image`` with the detected vertices ``uv`` (4, 2)
-    (circles, labelled 1-4; ``None`` or NaN when not detected) and the desired
+    """A BGR copy of the RGB ``image`` with the detected points ``uv`` (n, 2)
+    (circles, labelled 1-n; ``None`` or NaN when not detected) and the desired
     ones ``uv_star`` (crosses) drawn, and ``text`` at the top left."""
     import cv2
 
     out = np.ascontiguousarray(image[:, :, ::-1])
     scale = max(1, round(out.shape[0] / 512))
     for i, (u, v) in enumerate(np.asarray(uv_star)):
-        cv2.drawMarker(out, (round(u), round(v)), _VERTEX_BGR[i], cv2.MARKER_CROSS, 14 * scale, scale)
+        cv2.drawMarker(out, (round(u), round(v)), _VERTEX_BGR[i % 4], cv2.MARKER_CROSS, 14 * scale, scale)
     if uv is not None and np.all(np.isfinite(uv)):
         for i, (u, v) in enumerate(np.asarray(uv)):
-            cv2.circle(out, (round(u), round(v)), 6 * scale, _VERTEX_BGR[i], scale, cv2.LINE_AA)
+            cv2.circle(out, (round(u), round(v)), 6 * scale, _VERTEX_BGR[i % 4], scale, cv2.LINE_AA)
             cv2.putText(
                 out,
                 str(i + 1),
                 (round(u) + 8 * scale, round(v) - 8 * scale),
                 cv2.FONT_HERSHEY_SIMPLEX,
                 0.5 * scale,
-                _VERTEX_BGR[i],
+                _VERTEX_BGR[i % 4],
                 scale,
                 cv2.LINE_AA,
             )

@@ -6,6 +6,9 @@ it (plotting does not depend on a runner).
 
 from __future__ import annotations
 
+import functools
+import math
+
 import numpy as np
 
 from jaxservo.study import CONDITION_COLUMNS
@@ -103,10 +106,45 @@ def condition_summary(df):
     return pd.DataFrame(rows)[cols]
 
 
-def format_condition_summary(s) -> str:
-    """The summary as a fixed-width text table (varying factors only)."""
+def format_sig(x, digits: int = 3) -> str:
+    """``x`` with ``digits`` significant figures, for tables whose values span
+    decades (a fixed ``{:.3f}`` prints a relative error of 1e-5 as 0.000).
+
+    Integers (and integral floats below 1e15) print in full, booleans as
+    ``True``/``False``; ``1.234e-5`` prints as ``1.23e-05``, ``0.5`` as ``0.5``,
+    ``1234.5`` as ``1230``; 0 as ``0``; NaN and infinities as ``nan``, ``inf``,
+    ``-inf``. Exponents are used below 1e-4 and from 1e6 on."""
+    if isinstance(x, (bool, np.bool_)):
+        return str(bool(x))
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    x = float(x)
+    if math.isnan(x):
+        return "nan"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    if x == 0:
+        return "0"
+    if x.is_integer() and abs(x) < 1e15:
+        return str(int(x))
+    e = math.floor(math.log10(abs(x)))
+    if digits <= e < 6:  # e.g. 1234.5 -> 1230, not 1.23e+03
+        return f"{round(x, digits - 1 - e):.0f}"
+    return f"{x:.{digits}g}"
+
+
+def summary_columns(s) -> list[str]:
+    """The columns of the text summary of :func:`condition_summary`'s table ``s``:
+    the condition, the factors that vary, the success rate and its interval, the
+    settling times and the median errors."""
     varying = [c for c in CONDITION_COLUMNS if s[c].nunique() > 1]
     cols = ["condition", *varying, "valid_starts", "success_rate", "success_lo", "success_hi"]
-    cols += ["settling_median_s", "settling_p90_s", "final_error_median_px", "depth_error_first_median"]
-    fmt = {c: "{:.3f}".format for c in cols if s[c].dtype.kind == "f"}
+    return cols + ["settling_median_s", "settling_p90_s", "final_error_median_px", "depth_error_first_median"]
+
+
+def format_condition_summary(s, digits: int = 3) -> str:
+    """The summary as a fixed-width text table (varying factors only), floats
+    with ``digits`` significant figures (:func:`format_sig`)."""
+    cols = summary_columns(s)
+    fmt = {c: functools.partial(format_sig, digits=digits) for c in cols if s[c].dtype.kind == "f"}
     return s[cols].to_string(index=False, formatters=fmt)

@@ -9,6 +9,13 @@ Layout of a study folder::
     columns.json           what each column means
     summary.csv, summary.txt, summary.json   one row per condition
     *.png                  plots (see :func:`jaxservo.plots.study_figures`)
+    report.html            one page: config, table, figures (:mod:`jaxservo.report`)
+
+A study with a design (:class:`jaxservo.study.DesignConfig`) writes, instead of
+the per-condition summary and its plots (one condition per episode),
+``indices.json``, ``indices.csv`` and ``indices.txt`` (the sensitivity indices
+of each output, :func:`design_indices`), ``sensitivity_indices.png``
+(:func:`jaxservo.plots.sensitivity_figure`) and ``summary.json``.
 
 Chunk ``k`` holds episodes ``[k S, (k + 1) S)`` (S = ``chunk_size``). With P
 processes (``jax.distributed``), process p runs the chunks with ``k % P == p``;
@@ -34,7 +41,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from jaxservo import config as cfgmod
-from jaxservo import io
+from jaxservo import gsa, io
 from jaxservo.io import atomic_open, atomic_write_text, write_json
 from jaxservo.scenario import build_scenario
 from jaxservo.stats import (  # wilson_interval: re-exported for callers
@@ -44,10 +51,12 @@ from jaxservo.stats import (  # wilson_interval: re-exported for callers
 )
 from jaxservo.study import (
     CONDITION_COLUMNS,
+    DESIGN_COLUMNS,
     EPISODE_DOCS,
     METRIC_DOCS,
     StudyConfig,
     condition_arrays,
+    design_rows,
     episode_metrics,
 )
 
@@ -123,11 +132,10 @@ def _table(cfg: StudyConfig, idx: np.ndarray, metrics: dict):
     import pyarrow as pa
 
     conds = cfg.conditions
-    E = cfg.episodes_per_condition
-    c = idx // E
+    c = idx // cfg.per_condition
     cols = {"episode": pa.array(idx.astype(np.int64)), "condition": pa.array(c.astype(np.int32))}
-    cols["pose"] = pa.array((idx % E).astype(np.int32))
-    for name in CONDITION_COLUMNS:
+    cols["pose"] = pa.array(cfg.pose_index(idx).astype(np.int32))
+    for name in (*CONDITION_COLUMNS, *cfg.design_columns):
         cols[name] = pa.array([conds[i][name] for i in c])
     for name in METRIC_DOCS:
         v = metrics[name]
@@ -271,14 +279,19 @@ def finish(
     and a :class:`StudyError` says what failed; ``jaxservo merge`` retries.
     """
     from jaxservo.plots import study_figures
+    from jaxservo.report import write_report
 
     out = Path(out)
     table = merge(cfg, out)
-    docs = {**EPISODE_DOCS, **METRIC_DOCS}
+    docs = {**EPISODE_DOCS, **{k: DESIGN_COLUMNS[k] for k in cfg.design_columns}, **METRIC_DOCS}
+    if cfg.design is not None:
+        docs["pose"] = "random-draw index of the design row (initial pose, hand-eye directions, noise)"
     table = table.replace_schema_metadata({"jaxservo.columns": json.dumps(docs)})
     _write_parquet(out / "episodes.parquet", table)
     write_json(out / "columns.json", docs)
     df = table.to_pandas()
+    if cfg.design is not None:
+        return _finish_design(cfg, out, df, timing=timing, devices=devices, processes=processes)
     failed: list[str] = []
     s, text, figures = None, "", []
     try:
@@ -291,9 +304,16 @@ def finish(
         failed.append(f"the per-condition summary: {type(e).__name__}: {e}")
     if s is not None:
         try:
-            figures = study_figures(df, out)
+            figures = study_figures(df, out, horizon=cfg.scenario.duration)
         except Exception as e:
             failed.append(f"the figures: {type(e).__name__}: {e}")
+    if s is not None:
+        try:
+            write_report(
+                out, s, figures, title=f"Study {cfg.name} ({cfg.backend}, {cfg.n_episodes} episodes)"
+            )
+        except Exception as e:
+            failed.append(f"the report: {type(e).__name__}: {e}")
     ok = df["start_ok"].to_numpy(bool)
     summary = {
         "name": cfg.name,
@@ -307,6 +327,103 @@ def finish(
         "timing": timing or {},
         "figures": [str(p.name) for p in figures],
         "by_condition": s.to_dict(orient="records") if s is not None else None,
+        "failed": failed,
+        **io.provenance(),
+    }
+    if timing and timing.get("episodes_run"):
+        summary["timing"]["episodes_per_s"] = timing["episodes_run"] / max(timing["total_s"], 1e-9)
+    write_json(out / "summary.json", summary)
+    if failed:
+        raise FinishError(
+            f"{out}: episodes.parquet and summary.json are written, but {'; '.join(failed)}"
+            f" (run 'jaxservo merge {out}' to retry)"
+        )
+    io.mark_complete(out, "study")
+    summary["text"] = text
+    return summary
+
+
+def design_outputs(cfg: StudyConfig, df) -> dict[str, np.ndarray]:
+    """The design's outputs (``cfg.design.outputs``) of the episode table ``df``
+    in episode order, as float arrays: booleans as 0/1, a settling time that
+    never came (inf) as the episode's duration (censored at the horizon)."""
+    df = df.sort_values("episode")
+    out = {}
+    for name in cfg.design.outputs:
+        y = df[name].to_numpy(np.float64, na_value=np.nan)
+        if name == "settling_time_s":
+            y = np.where(np.isposinf(y), cfg.scenario.duration, y)
+        out[name] = y
+    return out
+
+
+def design_indices(cfg: StudyConfig, df) -> dict[str, dict]:
+    """The sensitivity indices (:func:`jaxservo.gsa.analyze`) of each output of a
+    design study's episode table ``df``, by output name."""
+    d = cfg.design
+    X, _ = design_rows(d)
+    bounds = d.factors.bounds()
+    return {
+        name: gsa.analyze(
+            d.method,
+            bounds,
+            X,
+            y,
+            levels=d.levels,
+            bootstrap=d.bootstrap,
+            conf_level=d.conf_level,
+            seed=d.seed,
+        )
+        for name, y in design_outputs(cfg, df).items()
+    }
+
+
+def _finish_design(cfg: StudyConfig, out: Path, df, *, timing, devices: int, processes: int) -> dict:
+    """:func:`finish` of a design study: the indices files, their figure, summary.json."""
+    import pandas as pd
+
+    from jaxservo.plots import sensitivity_figure
+
+    failed: list[str] = []
+    indices, text, figures = None, "", []
+    try:
+        indices = design_indices(cfg, df)
+        write_json(
+            out / "indices.json",
+            {
+                "method": cfg.design.method,
+                "samples": cfg.design.samples,
+                "episodes": cfg.n_episodes,
+                "conf_level": cfg.design.conf_level,
+                "bootstrap": cfg.design.bootstrap,
+                "factors": {k: list(v) for k, v in cfg.design.factors.bounds().items()},
+                "outputs": indices,
+            },
+        )
+        with atomic_open(out / "indices.csv", "w") as f:
+            pd.DataFrame(gsa.indices_rows(indices)).to_csv(f, index=False)
+        text = gsa.format_indices(indices)
+        atomic_write_text(out / "indices.txt", text + "\n")
+    except Exception as e:  # the finishing step must not lose the table
+        failed.append(f"the sensitivity indices: {type(e).__name__}: {e}")
+    if indices is not None:
+        try:
+            figures = [sensitivity_figure(indices, out / "sensitivity_indices.png")]
+        except Exception as e:
+            failed.append(f"the figures: {type(e).__name__}: {e}")
+    ok = df["start_ok"].to_numpy(bool)
+    summary = {
+        "name": cfg.name,
+        "backend": cfg.backend,
+        "episodes": cfg.n_episodes,
+        "design": cfg.design.method,
+        "valid_starts": int(ok.sum()),
+        "success_rate": float(df["converged"].to_numpy(bool)[ok].mean()) if ok.any() else float("nan"),
+        "devices_per_process": devices,
+        "processes": processes,
+        "timing": timing or {},
+        "figures": [str(p.name) for p in figures],
+        "indices": indices,
         "failed": failed,
         **io.provenance(),
     }

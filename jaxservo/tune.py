@@ -120,8 +120,52 @@ class GridConfig:
         require(
             self.points**n_params <= 100_000,
             prefix + "points",
-            f"at most 100000 grid points over the {n_params} tuned parameters",
+            f"at most 100000 grid points over the {n_params} tuned parameters (or 0: the random"
+            " search and CMA-ES baselines work at any number of parameters)",
             f"{self.points}^{n_params}",
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """The derivative-free baselines the tuning is compared with at equal compute
+    (:mod:`jaxservo.tune_baselines`). Each gets the budget the gradient method
+    spent, in forward-episode equivalents measured in the same run (its wall time
+    without compiles over the time of one forward training episode), searches the
+    grid's box (``initial * span^[-1, 1]`` per log-parameter, :class:`GridConfig`)
+    on the training episodes (forward only) and its best point is evaluated on
+    the held-out episodes. Both work at any number of parameters (13 with
+    ``tune_pi: per_joint``, where the grid is refused).
+
+    Attributes:
+      random_search: uniform samples of the log-parameters in the box, seeded,
+        ``grid.batch`` points per compiled call.
+      cma: CMA-ES (the ``cma`` package) from the initial gains, one batched
+        forward call per generation.
+      cma_sigma0: CMA-ES's initial step size in log-parameter units (0.5: a
+        factor ``e^0.5 = 1.65`` on the gains).
+      cma_popsize: candidates per generation; null: cma's default
+        ``4 + floor(3 ln P)`` (7 for 3 parameters, 11 for 13). The default, 8,
+        is the default ``grid.batch``: when they are equal the grid, the random
+        search and CMA-ES run one compiled forward program (another population
+        compiles another).
+      seed: seed of the random samples and of CMA-ES (cma gets ``seed + 1``: its
+        seed 0 means "from the clock").
+    """
+
+    random_search: bool = True
+    cma: bool = True
+    cma_sigma0: float = 0.5
+    cma_popsize: int | None = 8
+    seed: Seed = 0
+
+    def check(self, prefix: str = "") -> None:
+        require(self.cma_sigma0 > 0, prefix + "cma_sigma0", "a step size > 0 (log units)", self.cma_sigma0)
+        require(
+            self.cma_popsize is None or 2 <= self.cma_popsize <= 4096,
+            prefix + "cma_popsize",
+            "an integer in [2, 4096] or null (cma's default)",
+            self.cma_popsize,
         )
 
 
@@ -140,6 +184,12 @@ class TuneConfig:
       poses: how the initial poses of the scenarios are sampled.
       train_episodes: scenarios in the training batch (the loss is their mean).
       heldout_episodes: scenarios of the held-out evaluation (other poses and noise).
+      heldout_every: the held-out loss every this many optimizer steps and at the
+        last update's theta (forward; 0: never). When > 0 the tuned gains are
+        those with the lowest held-out loss among them, not the lowest training
+        loss: a model selection on the held-out episodes, which the summary
+        states (``tuned_selected_on``); its forward episodes count in the
+        gradient method's cost.
       gain_form: ``constant`` (tune ``lambda``; the scenario's gain must be
         constant) or ``adaptive`` (tune ``l0``, ``linf``, ``l0_slope``; the
         initial gain must have ``l0 > linf`` and ``l0_slope > 0``).
@@ -151,6 +201,8 @@ class TuneConfig:
         ``forward`` (``jax.jacfwd``: cheaper in memory, costlier with many
         parameters).
       grid: the grid search to compare with.
+      baselines: random search and CMA-ES at the gradient method's measured
+        compute (:class:`BaselineConfig`).
       seed: PRNG seed of the poses and the pixel noise.
     """
 
@@ -162,12 +214,14 @@ class TuneConfig:
     )
     train_episodes: int = 16
     heldout_episodes: int = 16
+    heldout_every: int = 0
     gain_form: Literal["constant", "adaptive"] = "constant"
     tune_pi: Literal["none", "scale", "per_joint"] = "scale"
     loss: LossConfig = LossConfig()
     optimizer: OptimizerConfig = OptimizerConfig()
     gradient: Literal["reverse", "forward"] = "reverse"
     grid: GridConfig = GridConfig()
+    baselines: BaselineConfig = BaselineConfig()
     seed: Seed = 0
 
     def check(self, prefix: str = "") -> None:
@@ -178,6 +232,12 @@ class TuneConfig:
         self.optimizer.check(p + "optimizer.")
         for f in ("train_episodes", "heldout_episodes"):
             require(1 <= getattr(self, f) <= 65536, p + f, "an integer in [1, 65536]", getattr(self, f))
+        require(
+            0 <= self.heldout_every <= 10000,
+            p + "heldout_every",
+            "an integer in [0, 10000]",
+            self.heldout_every,
+        )
         g = self.scenario.gain
         if self.gain_form == "constant":
             require(
@@ -214,6 +274,7 @@ class TuneConfig:
             self.scenario.depth_method,
         )
         self.grid.check(p + "grid.", len(param_names(self)))
+        self.baselines.check(p + "baselines.")
 
 
 # --- parameters -------------------------------------------------------------------
@@ -290,6 +351,14 @@ def tuned_scenario(cfg: TuneConfig, theta) -> RunConfig:
     g = n["gain"]
     gain = GainConfig(l0=max(g["l0"], g["linf"]), linf=g["linf"], l0_slope=g["l0_slope"])
     return dataclasses.replace(cfg.scenario, gain=gain, kp=tuple(n["kp"]), ki=tuple(n["ki"]))
+
+
+def search_box(cfg: TuneConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The box (lower, upper) (P,) of ``theta`` that the grid, the random search
+    and CMA-ES search: the initial ``theta`` plus or minus ``log grid.span``."""
+    th0 = initial_params(cfg)
+    h = math.log(cfg.grid.span)
+    return th0 - h, th0 + h
 
 
 def grid_points(cfg: TuneConfig) -> np.ndarray:

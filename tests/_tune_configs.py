@@ -15,10 +15,14 @@ CAMERA = {
     "poses": {"offset_xy_m": 0.03, "offset_z_m": [-0.1, -0.02], "tilt_deg": 8.0, "roll_deg": [-30.0, 30.0]},
     "train_episodes": 4,
     "heldout_episodes": 4,
+    "heldout_every": 4,  # steps 0, 4 and the last theta; the tuned gains chosen on them
     "gain_form": "adaptive",
     "tune_pi": "none",
     "optimizer": {"steps": 8, "learning_rate": 0.2},
     "grid": {"points": 3, "span": 2.0, "batch": 9},
+    # CMA-ES's population = the grid's batch: the grid, the random search and
+    # CMA-ES share one compiled forward program.
+    "baselines": {"cma_popsize": 9, "seed": 2},
     "seed": 3,
 }
 

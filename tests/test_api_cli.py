@@ -93,11 +93,13 @@ CONFIG_CLASSES = {
     "depth": DepthTablesConfig,
     "run": RunConfig,
     "sensitivity": StudyConfig,
+    "sensitivity_sobol": StudyConfig,
     "tune": TuneConfig,
     "vision_depth": VisionDepthConfig,
     "vision_depth_real": VisionDepthConfig,
     "vision_servo": VisionServoConfig,
     "vision_servo_marker": VisionServoConfig,
+    "vision_servo_board": VisionServoConfig,
     "vision_servo_real": VisionServoConfig,
 }
 

@@ -51,6 +51,7 @@ def _command(name: str) -> list[str]:
         "calibrate": ["calibrate"],
         "compare_opencv": ["compare-opencv"],
         "sensitivity": ["study"],
+        "sensitivity_sobol": ["study"],
         "tune": ["tune"],
     }.get(stem, ["depth-tables"] if stem.startswith("depth_tables") else ["run"])
 

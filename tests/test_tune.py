@@ -1,6 +1,7 @@
 """Gain tuning through the rollout: parameters, configs, the masked gradient
 against finite differences and forward mode, the command end to end (tuned loss
-against the grid search, resume), float32, and the arm's gradient (background job)."""
+against the grid search, random search and CMA-ES with the cost accounting,
+resume), float32, and the arm's gradient (background job)."""
 
 from __future__ import annotations
 
@@ -22,8 +23,10 @@ from jaxservo.tune import (
     initial_params,
     masked_mean,
     param_names,
+    search_box,
     tuned_scenario,
 )
+from jaxservo.tune_baselines import budget_points, random_points, run_cma
 from jaxservo.tune_runner import compiled, run_tune, setup
 from tests import _jobs
 from tests._tune_configs import CAMERA, with_fixed_poses
@@ -68,6 +71,9 @@ def test_config_errors_name_the_field():
     assert err({"loss": {"image_margin_px": 0.0}}) == "loss.image_margin_px"
     assert err({"train_episodes": 0}) == "train_episodes"
     assert err({"gradient": "backward"}) == "gradient"
+    assert err({"baselines": {"cma_sigma0": 0.0}}) == "baselines.cma_sigma0"
+    assert err({"baselines": {"cma_popsize": 1}}) == "baselines.cma_popsize"
+    assert err({"baselines": {"seed": -1}}) == "baselines.seed"
     assert err({"scenario": {"dtype": "float32"}}) == "scenario.depth_method"  # see test_float32_...
     config.from_dict(TuneConfig, {"scenario": {"dtype": "float32", "depth_method": "refine"}})
 
@@ -105,6 +111,35 @@ def test_masked_mean():
     assert float(loss) == 1.0 and grad.tolist() == [1.0, 2.0]
     loss, grad, used = masked_mean(losses, grads, jnp.zeros(4, bool))
     assert np.isnan(float(loss)) and grad.tolist() == [0.0, 0.0] and not bool(used.any())
+
+
+def test_baselines_search_the_box_with_exact_budgets():
+    """Random search and CMA-ES (NumPy, a quadratic objective, no rollout) at 13
+    parameters (per_joint, where the grid is refused): seeded, inside the grid's
+    box, as many points or whole generations as the budget pays for."""
+    cfg = {"tune_pi": "per_joint", "grid": {"points": 0}, "baselines": {"cma_popsize": None}}
+    cfg = config.from_dict(TuneConfig, cfg)
+    lo, hi = search_box(cfg)
+    assert lo.shape == (13,)
+    np.testing.assert_allclose(hi - lo, 2 * np.log(cfg.grid.span), rtol=1e-14)
+    pts = random_points(cfg, 50)
+    assert pts.shape == (50, 13) and np.all((pts >= lo) & (pts <= hi))
+    np.testing.assert_array_equal(random_points(cfg, 20), pts[:20])  # a longer run extends it
+    assert budget_points(99.9, 10) == 9 and budget_points(100.0, 10) == 10 and budget_points(3.0, 10) == 1
+    target = lo + 0.3 * (hi - lo)
+    calls = []
+
+    def evaluate(X):
+        calls.append(len(X))
+        return np.sum((X - target) ** 2, axis=1)
+
+    res = run_cma(cfg, evaluate, budget_episodes=16 * 11 * 12 + 5, episodes=16)
+    assert res["popsize"] == 11 and res["generations"] == 12 and calls == [11] * 12  # 4 + floor(3 ln 13)
+    assert res["thetas"].shape == (132, 13) and np.all((res["thetas"] >= lo) & (res["thetas"] <= hi))
+    f0 = float(np.sum((initial_params(cfg) - target) ** 2))
+    assert res["losses"].min() < f0
+    again = run_cma(cfg, lambda X: np.sum((X - target) ** 2, axis=1), 16 * 11 * 12 + 5, 16)
+    np.testing.assert_array_equal(again["thetas"], res["thetas"])  # seeded
 
 
 def test_gradient_matches_finite_differences_and_forward_mode(cam):
@@ -162,9 +197,12 @@ def test_non_finite_episode_is_masked_and_reported(cam):
 def test_tune_command_beats_grid_and_resumes(tmp_path, cam):
     """``jaxservo tune`` end to end on the camera backend: Adam lowers the
     training loss below the initial one and below the best point of a 3 x 3 x 3
-    grid over the same parameters with fewer rollouts; the tuned gains win on the
-    held-out scenarios; the files are there. A run interrupted after step 3 and
-    started again gives the same history."""
+    grid over the same parameters; the tuned gains win on the held-out
+    scenarios (the tuned gains chosen on the held-out loss every 4 steps); random
+    search and CMA-ES ran with the gradient's measured budget;
+    the cost accounting is consistent (equivalents = wall time over the measured
+    forward-episode time, exact episode counts); the files are there. A run
+    interrupted after step 3 and started again gives the same history."""
     cfg, _, _ = cam
     path = tmp_path / "tune.yaml"
     path.write_text(yaml.safe_dump(config.to_dict(cfg)))
@@ -178,7 +216,8 @@ def test_tune_command_beats_grid_and_resumes(tmp_path, cam):
     assert s["tuned_beats_grid"] is True
     assert s["train_loss_tuned"] < s["grid_best_train_loss"] <= s["train_loss_initial"]
     r = s["rollouts"]
-    assert r["tuning_rollouts"] < r["grid_rollouts"] and r["grid_points"] == 27
+    assert r["grid_points"] == 27
+    _check_costs(cfg, s, out)
     held = {row["gains"]: row for row in s["heldout"]}
     assert held["tuned"]["loss"] < held["initial"]["loss"]
     assert s["episodes_masked_max"] == 0
@@ -203,11 +242,73 @@ def test_tune_command_beats_grid_and_resumes(tmp_path, cam):
     import pandas as pd
 
     a, b = pd.read_csv(out / "history.csv"), pd.read_csv(part / "history.csv")
-    pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"), rtol=1e-13)
+    timing = ["seconds", "compiled", "heldout_seconds", "heldout_compile_s"]
+    pd.testing.assert_frame_equal(a.drop(columns=timing), b.drop(columns=timing), rtol=1e-13)
     assert s2["train_loss_tuned"] == pytest.approx(s["train_loss_tuned"], rel=1e-13)
     other = dataclasses.replace(cfg, seed=4)
     with pytest.raises(Exception, match="another config"):
         run_tune(other, part, progress=False)
+
+
+def _check_costs(cfg, s, out):
+    """The structure and consistency of summary.json's cost accounting (no timing thresholds)."""
+    import pandas as pd
+
+    E, B = cfg.train_episodes, cfg.grid.batch
+    c = s["cost"]
+    fe = c["forward_episode_s"]
+    assert fe > 0 and fe == pytest.approx(c["forward_points_s"] / (B * E), rel=1e-12)
+    assert c["gradient_episode_s"] == pytest.approx(c["gradient_batch_s"] / E, rel=1e-12)
+    assert c["gradient_over_forward_episode"] == pytest.approx(c["gradient_episode_s"] / fe, rel=1e-12)
+    assert c["gradient_over_forward"] == pytest.approx(
+        c["gradient_batch_s"] / c["forward_batch_s"], rel=1e-12
+    )
+    m = c["methods"]
+    assert set(m) == {"gradient", "grid", "random_search", "cma"}
+    for k, v in m.items():
+        assert v["wall_s"] >= 0 and v["compile_s"] >= 0, k
+        assert v["forward_equivalents"] == pytest.approx(v["wall_s"] / fe, rel=1e-12), k
+    g = m["gradient"]
+    assert g["steps"] == cfg.optimizer.steps
+    n_held = len(range(0, cfg.optimizer.steps, cfg.heldout_every)) + 1  # and the last theta
+    assert g["heldout_evaluations"] == n_held
+    assert g["gradient_episodes"] == cfg.optimizer.steps * E
+    assert g["forward_episodes"] == E + n_held * cfg.heldout_episodes
+    budget = c["budget_forward_equivalents"]
+    assert budget == pytest.approx(g["forward_equivalents"], rel=1e-12)
+    assert m["grid"]["forward_episodes"] == 27 * E and m["grid"]["gradient_episodes"] == 0
+    n_rs = budget_points(budget, E)
+    assert m["random_search"]["points"] == n_rs and m["random_search"]["forward_episodes"] == n_rs * E
+    cm = m["cma"]
+    assert cm["popsize"] == cfg.baselines.cma_popsize == B  # shares the grid's compiled program
+    assert cm["generations"] == budget_points(budget, cm["popsize"] * E)
+    assert cm["points"] == cm["generations"] * cm["popsize"] and cm["forward_episodes"] == cm["points"] * E
+    lo, hi = search_box(cfg)
+    for name, method in (("random_search.csv", "random_search"), ("cma.csv", "cma")):
+        df = pd.read_csv(out / name)
+        th = df[list(param_names(cfg))].to_numpy()
+        assert len(df) == m[method]["points"] and np.all((th >= lo - 1e-12) & (th <= hi + 1e-12))
+        assert s["baseline_best"][method]["train_loss"] == pytest.approx(df["loss"].min(), rel=1e-12)
+        assert df["seconds"].sum() == pytest.approx(m[method]["wall_s"], rel=1e-9)
+    table = {row["method"]: row for row in s["methods"]}
+    assert list(table) == ["initial", "gradient", "grid", "random_search", "cma"]
+    held = {row["gains"]: row["loss"] for row in s["heldout"]}
+    names = {"gradient": "tuned", "grid": "grid_best", "random_search": "random_best", "cma": "cma_best"}
+    for k, row in table.items():
+        assert np.isfinite(row["train_loss"]) and row["heldout_loss"] == held[names.get(k, k)]
+        if k != "initial":
+            assert row["forward_equivalents"] == m[k]["forward_equivalents"]
+    text = (out / "evaluation.txt").read_text()
+    assert "fwd-equiv" in text and all(k in text for k in table)
+    h = pd.read_csv(out / "history.csv")  # the gains in natural units next to theta
+    np.testing.assert_allclose(h["linf"], np.exp(h["log_linf"]), rtol=1e-12)
+    np.testing.assert_allclose(h["l0"], h["linf"] + np.exp(h["log_l0_minus_linf"]), rtol=1e-12)
+    np.testing.assert_allclose(h["l0_slope"], np.exp(h["log_l0_slope"]), rtol=1e-12)
+    held_steps = h.index[np.isfinite(h["heldout_loss"])].tolist()
+    assert held_steps == list(range(0, cfg.optimizer.steps, cfg.heldout_every))
+    assert s["tuned_selected_on"].startswith("held-out loss")
+    if s["tuned_step"] < len(h):
+        assert h["heldout_loss"][s["tuned_step"]] == pytest.approx(held["tuned"], rel=1e-12)
 
 
 def test_float32_gradient_matches_float64(cam):

@@ -1,0 +1,102 @@
+"""Derivative-free baselines of the gain tuning at equal compute: random search and
+CMA-ES over the log-parameters ``theta`` of :mod:`jaxservo.tune`.
+
+Both search the grid's box (:func:`jaxservo.tune.search_box`) with a budget in
+forward episodes (the gradient method's measured spend in forward-episode
+equivalents, see :mod:`jaxservo.tune_runner`), call ``evaluate(thetas)`` with a
+batch of points (n, P) and get the mean training loss of each (n,) back; the
+runner evaluates a batch as one compiled, vmapped forward call. The functions
+here are NumPy only (no JAX), so they are cheap to test with any objective.
+
+CMA-ES is the ``cma`` package (Hansen's reference implementation) rather than
+evosax: it is the implementation the method's papers and benchmarks use, it adds
+no second JAX program to compile (the optimizer's update is a few small NumPy
+operations per generation, nothing next to a batch of rollouts), and its
+ask/tell interface fits the batched rollout: each generation is asked for, run as
+one batched forward call of the rollout, and told its losses.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+
+from jaxservo.tune import TuneConfig, initial_params, search_box
+
+#: Loss told to CMA-ES for a candidate whose mean loss is not finite (no episode
+#: of it had a finite loss): worse than any finite one it has seen.
+_PENALTY = 1e30
+
+
+def budget_points(budget_episodes: float, episodes_per_point: int) -> int:
+    """Candidates a budget of ``budget_episodes`` forward episodes pays for, each
+    evaluated on ``episodes_per_point`` episodes (at least one)."""
+    return max(1, int(math.floor(budget_episodes / episodes_per_point + 1e-9)))
+
+
+def random_points(cfg: TuneConfig, n: int) -> np.ndarray:
+    """``n`` points (n, P) uniform in the search box, from ``baselines.seed``. The
+    first ``k`` points do not depend on ``n`` (a resumed run with another budget
+    goes on with the same sequence)."""
+    lo, hi = search_box(cfg)
+    rng = np.random.default_rng(cfg.baselines.seed)
+    return lo + (hi - lo) * rng.uniform(size=(n, lo.shape[0]))
+
+
+def cma_popsize(cfg: TuneConfig) -> int:
+    """CMA-ES's population: ``baselines.cma_popsize`` or cma's default
+    ``4 + floor(3 ln P)``."""
+    p = cfg.baselines.cma_popsize
+    return p if p is not None else 4 + int(3 * math.log(len(initial_params(cfg))))
+
+
+def run_cma(
+    cfg: TuneConfig, evaluate: Callable[[np.ndarray], np.ndarray], budget_episodes: float, episodes: int
+) -> dict:
+    """CMA-ES from the initial ``theta`` with step ``baselines.cma_sigma0`` inside
+    the search box (cma's bound transform), for as many whole generations as
+    ``budget_episodes`` pays at ``popsize * episodes`` forward episodes each (at
+    least one). Each generation is one ``evaluate`` call of ``popsize`` points.
+
+    Returns ``thetas`` (N, P) and ``losses`` (N,) of every candidate in order,
+    ``generation`` (N,), ``popsize``, ``generations`` and the warnings cma gave
+    (recorded, not raised)."""
+    import cma
+
+    lam = cma_popsize(cfg)
+    gens = budget_points(budget_episodes, lam * episodes)
+    lo, hi = search_box(cfg)
+    opts = {
+        "bounds": [lo.tolist(), hi.tolist()],
+        "popsize": lam,
+        "seed": cfg.baselines.seed % (2**32 - 1) + 1,  # cma: 0 means "from the clock"
+        "verbose": -9,
+        "maxfevals": math.inf,
+        "tolfun": 0.0,
+        "tolfunhist": 0.0,
+        "tolx": 0.0,
+        "tolstagnation": 10**9,
+        "tolflatfitness": 10**9,
+    }
+    thetas, losses, gen = [], [], []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        es = cma.CMAEvolutionStrategy(initial_params(cfg), cfg.baselines.cma_sigma0, opts)
+        for g in range(gens):
+            X = np.asarray(es.ask(), np.float64)
+            f = np.asarray(evaluate(X), np.float64)
+            thetas.append(X)
+            losses.append(f)
+            gen += [g] * len(X)
+            es.tell(list(X), [float(v) if np.isfinite(v) else _PENALTY for v in f])
+    return {
+        "thetas": np.concatenate(thetas),
+        "losses": np.concatenate(losses),
+        "generation": np.asarray(gen),
+        "popsize": lam,
+        "generations": gens,
+        "warnings": sorted({str(w.message) for w in caught}),
+    }
