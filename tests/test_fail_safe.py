@@ -546,6 +546,21 @@ def test_ctrl_c_in_process(tmp_path):
     assert not out.exists()
 
 
+#: Runs ``python ARGS`` with SIGINT as a shell leaves it for a command (default
+#: disposition, not blocked), whatever this test session's process has: in the
+#: full CI run both Ctrl-C tests lost the interrupt although each passes alone
+#: and after the same modules in one process (cause not found; the session's
+#: background jobs differ), so the command must not inherit that state. (Not a
+#: ``preexec_fn``: a fork of a process running JAX warns.)
+_AS_FROM_A_TERMINAL = [
+    sys.executable,
+    "-c",
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL);"
+    " signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT});"
+    " os.execv(sys.executable, [sys.executable, *sys.argv[1:]])",
+]
+
+
 def test_ctrl_c_from_the_terminal(tmp_path):
     """SIGINT to a real ``jaxservo depth-tables`` process mid-job: exit 130, one
     final line, no traceback, no folder left."""
@@ -553,7 +568,7 @@ def test_ctrl_c_from_the_terminal(tmp_path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
         [
-            sys.executable,
+            *_AS_FROM_A_TERMINAL,
             "-m",
             "jaxservo.cli",
             "depth-tables",
@@ -636,29 +651,42 @@ def test_ctrl_c_in_a_study_keeps_its_chunks_and_resumes(tmp_path):
     assert {r["settling_median_s"] for r in summary["by_condition"]} == {1.0}  # over the settled ones
 
 
+_GC_INTERRUPT = """
+import gc, sys, time
+from unittest import mock
+from jaxservo.cli import main
+
+def cb(phase, info):
+    if phase == "start":
+        gc.callbacks.remove(cb)
+        raise KeyboardInterrupt
+
+def job(*a, **k):
+    gc.callbacks.append(cb)
+    gc.collect()
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < 5:  # the re-raised interrupt lands here
+        time.sleep(0.01)
+    raise AssertionError("the interrupt was lost")
+
+with mock.patch("jaxservo.paper.run_depth_tables", job):
+    sys.exit(main(["depth-tables", "--config", sys.argv[1], "--out", sys.argv[2]]))
+"""
+
+
 def test_ctrl_c_in_a_gc_callback_is_not_lost(tmp_path):
     """Python swallows a KeyboardInterrupt raised in a garbage-collection callback
-    (printing "Exception ignored"); the command re-raises it and stops."""
-    import gc
-    import time
-
-    def cb(phase, info):
-        if phase == "start":
-            gc.callbacks.remove(cb)
-            raise KeyboardInterrupt
-
-    def job(*a, **k):
-        gc.callbacks.append(cb)
-        gc.collect()
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < 5:  # the re-raised interrupt lands here
-            time.sleep(0.01)
-        raise AssertionError("the interrupt was lost")
-
+    (printing "Exception ignored"); the command re-raises it and stops. Run in a
+    fresh interpreter started as from a terminal (:data:`_AS_FROM_A_TERMINAL`):
+    the re-raise needs Python's own SIGINT handler, which a command always has."""
     out = tmp_path / "o"
-    with mock.patch("jaxservo.paper.run_depth_tables", job):
-        rc, _, stderr = _cli(
-            ["depth-tables", "--config", str(ROOT / "configs/depth_tables_quick.yaml"), "--out", str(out)]
-        )
-    assert rc == 130 and "Exception ignored" not in stderr and "Traceback" not in stderr, stderr
+    proc = subprocess.run(
+        [*_AS_FROM_A_TERMINAL, "-c", _GC_INTERRUPT, str(ROOT / "configs/depth_tables_quick.yaml"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    stderr = proc.stderr
+    assert proc.returncode == 130, stderr
+    assert "Exception ignored" not in stderr and "Traceback" not in stderr, stderr
     assert not out.exists()
