@@ -239,6 +239,24 @@ def marker_texture(dictionary: str, marker_id: int, *, border_bits: int = 1, tex
     return np.ascontiguousarray(np.rot90(printed))
 
 
+def _print_on_square(spec, sq, name: str, img: np.ndarray, path, joint_limits: bool, timestep):
+    """Texture the ``square`` geom ``sq`` of ``spec`` with the print ``img`` (its
+    white as white as the plate around it), remove the ``marker`` dot, and compile
+    with :func:`jaxservo.arm.load_mj_model`'s options: the end of both target models."""
+    mat = _grey_material(spec, name, img)
+    plate = spec.material("plate")
+    mat.rgba = plate.rgba if plate is not None else [1.0, 1.0, 1.0, 1.0]
+    sq.material = name
+    dot = spec.geom(MARKER_DOT_GEOM)
+    if dot is not None:
+        spec.delete(dot)
+    m = spec.compile()
+    ref = load_mj_model(path, joint_limits=joint_limits, timestep=timestep)
+    m.opt.disableflags = ref.opt.disableflags
+    m.opt.timestep = ref.opt.timestep
+    return m
+
+
 def marker_target_model(
     dictionary: str = "DICT_APRILTAG_36h11",
     marker_id: int = 0,
@@ -260,19 +278,7 @@ def marker_target_model(
     sq = spec.geom(SQUARE_GEOM)
     if sq is None or sq.type != mujoco.mjtGeom.mjGEOM_BOX or abs(sq.size[0] - sq.size[1]) > 1e-12:
         raise ValueError(f"marker_target_model: the model has no square box geom {SQUARE_GEOM!r}")
-    mat = _grey_material(spec, "fiducial", img)
-    plate = spec.material("plate")
-    # the white cells as white as the plate around them
-    mat.rgba = plate.rgba if plate is not None else [1.0, 1.0, 1.0, 1.0]
-    sq.material = "fiducial"
-    dot = spec.geom(MARKER_DOT_GEOM)
-    if dot is not None:
-        spec.delete(dot)
-    m = spec.compile()
-    ref = load_mj_model(path, joint_limits=joint_limits, timestep=timestep)
-    m.opt.disableflags = ref.opt.disableflags
-    m.opt.timestep = ref.opt.timestep
-    return m
+    return _print_on_square(spec, sq, "fiducial", img, path, joint_limits, timestep)
 
 
 # ----------------------------------------------------------------------------- board target
@@ -338,15 +344,4 @@ def board_target_model(
     L = board.getMarkerLength()
     # the geom's x is the print's rows (target x), its y the print's columns
     sq.size = [h_cells * L / cells / 2, w_cells * L / cells / 2, sq.size[2]]
-    mat = _grey_material(spec, "board_target", img)
-    plate = spec.material("plate")
-    mat.rgba = plate.rgba if plate is not None else [1.0, 1.0, 1.0, 1.0]
-    sq.material = "board_target"
-    dot = spec.geom(MARKER_DOT_GEOM)
-    if dot is not None:
-        spec.delete(dot)
-    m = spec.compile()
-    ref = load_mj_model(path, joint_limits=joint_limits, timestep=timestep)
-    m.opt.disableflags = ref.opt.disableflags
-    m.opt.timestep = ref.opt.timestep
-    return m
+    return _print_on_square(spec, sq, "board_target", img, path, joint_limits, timestep)

@@ -267,6 +267,23 @@ def merge(cfg: StudyConfig, out: str | Path):
     return table
 
 
+def _close(out: Path, summary: dict, failed: list[str], timing: dict | None, text: str) -> dict:
+    """The end of both finishing steps (grid and design): the episode rate,
+    ``summary.json``, a :class:`FinishError` naming what failed, else the folder
+    marked complete; returns ``summary`` with its ``text``."""
+    if timing and timing.get("episodes_run"):
+        summary["timing"]["episodes_per_s"] = timing["episodes_run"] / max(timing["total_s"], 1e-9)
+    write_json(out / "summary.json", summary)
+    if failed:
+        raise FinishError(
+            f"{out}: episodes.parquet and summary.json are written, but {'; '.join(failed)}"
+            f" (run 'jaxservo merge {out}' to retry)"
+        )
+    io.mark_complete(out, "study")
+    summary["text"] = text
+    return summary
+
+
 def finish(
     cfg: StudyConfig, out: str | Path, *, timing: dict | None = None, devices: int = 1, processes: int = 1
 ) -> dict:
@@ -330,17 +347,7 @@ def finish(
         "failed": failed,
         **io.provenance(),
     }
-    if timing and timing.get("episodes_run"):
-        summary["timing"]["episodes_per_s"] = timing["episodes_run"] / max(timing["total_s"], 1e-9)
-    write_json(out / "summary.json", summary)
-    if failed:
-        raise FinishError(
-            f"{out}: episodes.parquet and summary.json are written, but {'; '.join(failed)}"
-            f" (run 'jaxservo merge {out}' to retry)"
-        )
-    io.mark_complete(out, "study")
-    summary["text"] = text
-    return summary
+    return _close(out, summary, failed, timing, text)
 
 
 def design_outputs(cfg: StudyConfig, df) -> dict[str, np.ndarray]:
@@ -427,17 +434,7 @@ def _finish_design(cfg: StudyConfig, out: Path, df, *, timing, devices: int, pro
         "failed": failed,
         **io.provenance(),
     }
-    if timing and timing.get("episodes_run"):
-        summary["timing"]["episodes_per_s"] = timing["episodes_run"] / max(timing["total_s"], 1e-9)
-    write_json(out / "summary.json", summary)
-    if failed:
-        raise FinishError(
-            f"{out}: episodes.parquet and summary.json are written, but {'; '.join(failed)}"
-            f" (run 'jaxservo merge {out}' to retry)"
-        )
-    io.mark_complete(out, "study")
-    summary["text"] = text
-    return summary
+    return _close(out, summary, failed, timing, text)
 
 
 def load_study(out: str | Path) -> StudyConfig:

@@ -128,6 +128,13 @@ DepthTargetKind = Literal["square", "marker"]
 TargetKind = Literal["square", "marker", "board"]
 
 
+def _require_int(value, lo: int, hi: int, field: str, expected: str) -> None:
+    """:func:`jaxservo.config.require` of an integer (not a bool) in ``[lo, hi]``."""
+    require(
+        not isinstance(value, bool) and isinstance(value, int) and lo <= value <= hi, field, expected, value
+    )
+
+
 @dataclasses.dataclass(frozen=True)
 class MarkerTargetConfig:
     """The fiducial marker printed on the target when ``target_kind`` is
@@ -149,20 +156,10 @@ class MarkerTargetConfig:
         p = prefix
         self.detector.check(p + "detector.")
         n = int(fiducial.dictionary(self.detector.dictionary).bytesList.shape[0])
-        require(
-            not isinstance(self.id, bool) and isinstance(self.id, int) and 0 <= self.id < n,
-            p + "id",
-            f"an integer in [0, {n}) (the IDs of {self.detector.dictionary})",
-            self.id,
+        _require_int(
+            self.id, 0, n - 1, p + "id", f"an integer in [0, {n}) (the IDs of {self.detector.dictionary})"
         )
-        require(
-            not isinstance(self.texels_per_cell, bool)
-            and isinstance(self.texels_per_cell, int)
-            and 1 <= self.texels_per_cell <= 64,
-            p + "texels_per_cell",
-            "an integer in [1, 64]",
-            self.texels_per_cell,
-        )
+        _require_int(self.texels_per_cell, 1, 64, p + "texels_per_cell", "an integer in [1, 64]")
 
 
 def detect_marker_target(
@@ -216,13 +213,7 @@ class BoardTargetConfig:
         p = prefix
         self.detector.check(p + "detector.")
         for name in ("columns", "rows"):
-            v = getattr(self, name)
-            require(
-                not isinstance(v, bool) and isinstance(v, int) and 1 <= v <= 8,
-                p + name,
-                "an integer in [1, 8]",
-                v,
-            )
+            _require_int(getattr(self, name), 1, 8, p + name, "an integer in [1, 8]")
         require(self.columns * self.rows >= 2, p + "rows", "at least 2 markers (columns x rows)", self.rows)
         require(2.0 <= self.marker_mm <= 50.0, p + "marker_mm", "a side in [2, 50] mm", self.marker_mm)
         cells = fiducial.marker_cells(self.detector.dictionary, 1)
@@ -234,22 +225,15 @@ class BoardTargetConfig:
             self.separation_mm,
         )
         n = int(fiducial.dictionary(self.detector.dictionary).bytesList.shape[0])
-        require(
-            not isinstance(self.first_id, bool)
-            and isinstance(self.first_id, int)
-            and 0 <= self.first_id <= n - self.columns * self.rows,
-            p + "first_id",
-            f"an integer in [0, {n - self.columns * self.rows}] (IDs of {self.detector.dictionary})",
+        last = n - self.columns * self.rows
+        _require_int(
             self.first_id,
+            0,
+            last,
+            p + "first_id",
+            f"an integer in [0, {last}] (IDs of {self.detector.dictionary})",
         )
-        require(
-            not isinstance(self.texels_per_cell, bool)
-            and isinstance(self.texels_per_cell, int)
-            and 1 <= self.texels_per_cell <= 64,
-            p + "texels_per_cell",
-            "an integer in [1, 64]",
-            self.texels_per_cell,
-        )
+        _require_int(self.texels_per_cell, 1, 64, p + "texels_per_cell", "an integer in [1, 64]")
 
     def board(self):
         """The ``cv2.aruco.GridBoard``."""
