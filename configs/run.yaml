@@ -26,6 +26,7 @@ v_max: 0.25                     # camera twist saturation [m/s]
 w_max_deg: 30.0                 # [deg/s]
 continuity_rate: null
 settle_px: 1.0
+settle_dwell_s: 0.5             # settled: inside the band for this long up to the end [s]
 joint_limits: false             # flag episodes that leave the joint ranges
 compare_rules: true             # the same episode under the six legacy rules' pairs
 seed: 0

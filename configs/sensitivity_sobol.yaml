@@ -17,6 +17,7 @@ scenario:
   v_max: 0.25
   w_max_deg: 30.0
   settle_px: 1.0
+  settle_dwell_s: 0.5
 poses:
   offset_xy_m: 0.04
   offset_z_m: [-0.20, -0.05]

@@ -51,6 +51,7 @@ scenario:
   w_max_deg: 30.0
   continuity_rate: null
   settle_px: 1.0
+  settle_dwell_s: 0.5
   joint_limits: false
   compare_rules: false
   seed: 0

@@ -140,7 +140,15 @@ from jaxservo.study import DesignConfig, DesignFactors, PoseSampling, StudyConfi
 from jaxservo.study_runner import StudyError, load_study, run_study
 from jaxservo.synthetic import square_image
 from jaxservo.transforms import Pose, se3_exp, so3_exp, so3_log, transform_points, world_to_camera
-from jaxservo.tune import BaselineConfig, LossConfig, TuneConfig, episode_loss, loss_and_grad
+from jaxservo.tune import (
+    BaselineConfig,
+    BoundConfig,
+    EpisodeResult,
+    LossConfig,
+    TuneConfig,
+    episode_loss,
+    loss_and_grad,
+)
 from jaxservo.tune_runner import TuneError, load_tune, run_tune
 from jaxservo.vision import (
     BoardTargetConfig,
@@ -151,7 +159,7 @@ from jaxservo.vision import (
     run_vision_depth,
     servo_from_images,
 )
-from jaxservo.vision_law import UNIT_CAMERA, VisionSettings
+from jaxservo.vision_law import UNIT_CAMERA, Settling, VisionSettings
 
 __version__ = "0.1.0"
 
@@ -165,6 +173,7 @@ __all__ = [
     "Board",
     "BoardDetection",
     "BoardTargetConfig",
+    "BoundConfig",
     "CalibrateConfig",
     "CalibrationError",
     "Camera",
@@ -182,6 +191,7 @@ __all__ = [
     "DetectorConfig",
     "Distortion",
     "Episode",
+    "EpisodeResult",
     "FACE_PAIRS",
     "FiducialConfig",
     "Gain",
@@ -206,6 +216,7 @@ __all__ = [
     "RunConfig",
     "SensorModel",
     "ServoSettings",
+    "Settling",
     "StudyConfig",
     "StudyError",
     "TRIPLET_123",

@@ -264,7 +264,11 @@ def settling_data(df, horizon: float | None = None) -> list[dict]:
     with ``rule``, ``n`` (valid starts), ``times`` (sorted settling times of the
     episodes that settled), ``censored`` (valid starts that never settled: not
     converged, an infinite time, or a time at or past ``horizon`` when given),
-    ``unknown`` (converged with a NaN time: in neither), ``t`` and ``fraction``
+    ``unknown`` (converged with a NaN time: in neither), ``late`` (valid starts
+    in the settling band at the last frame but not for the dwell,
+    ``in_band_at_end & ~converged``: they entered the band too late to tell;
+    among the censored; 0 for a table without ``in_band_at_end``, a missing
+    value counts as not in the band), ``t`` and ``fraction``
     (the fraction of the ``n`` episodes settled by time ``t``: a step function
     from 0 that ends at ``len(times) / n``, not at 1, when some are censored;
     with every episode followed to the horizon this is the Kaplan-Meier
@@ -274,6 +278,11 @@ def settling_data(df, horizon: float | None = None) -> list[dict]:
     for rule, h in valid.groupby("rule", sort=True):
         t = h["settling_time_s"].to_numpy(np.float64, na_value=np.nan)
         conv = h["converged"].to_numpy(bool)
+        if "in_band_at_end" in h:
+            band = np.nan_to_num(h["in_band_at_end"].to_numpy(np.float64, na_value=np.nan), nan=0.0) != 0
+            late = int(np.sum(band & ~conv))
+        else:
+            late = 0
         settled = conv & np.isfinite(t)
         if horizon is not None:
             settled &= t < horizon
@@ -287,6 +296,7 @@ def settling_data(df, horizon: float | None = None) -> list[dict]:
                 "times": times,
                 "censored": int(np.sum(~settled & ~unknown)),
                 "unknown": int(np.sum(unknown)),
+                "late": late,
                 "t": np.concatenate([[0.0], times]),
                 "fraction": np.arange(times.size + 1) / n,
             }
@@ -379,7 +389,9 @@ def build_study_figures(df, horizon: float | None = None) -> dict:
     styles_r = _rule_styles([s["rule"] for s in sd])
     for s in settled:
         marker, ls = styles_r[s["rule"]]
-        label = f"{s['rule']}: not settled {s['censored']} of {s['n']}"
+        label = f"{s['rule']}: not settled {s['censored']} of {s['n']}" + (
+            f" ({s['late']} entered the band too late to tell)" if s["late"] else ""
+        )
         a.step(
             np.append(s["t"], tmax),
             np.append(s["fraction"], s["fraction"][-1]),
@@ -407,6 +419,12 @@ def build_study_figures(df, horizon: float | None = None) -> dict:
         b.text(
             0.98, 0.97, f"not settled: {k} of {n}", transform=b.transAxes, ha="right", va="top", fontsize=8
         )
+        late = sum(s["late"] for s in sd)
+        if late:  # in the band at the last frame, not for the dwell: among the not settled
+            b.text(
+                0.98, 0.91, f"{late} entered the band too late to tell", transform=b.transAxes,
+                ha="right", va="top", fontsize=8,
+            )  # fmt: skip
     figs[STUDY_FIGURES[2]] = fig
     return figs
 
@@ -417,7 +435,8 @@ def study_figures(df, out: Path, horizon: float | None = None) -> list[Path]:
     filled or hollow per rounding, each series offset sideways), first-image
     depth error against depth (one curve per noise level, round-off marked) and
     the settling times per rule (fraction settled by time, censored episodes
-    counted apart). Returns the files written (:data:`STUDY_FIGURES`, in
+    counted apart, and among them those that entered the band too late to tell).
+    Returns the files written (:data:`STUDY_FIGURES`, in
     ``out``); see :func:`build_study_figures`."""
     out = Path(out)
     return [_save(fig, out / name) for name, fig in build_study_figures(df, horizon).items()]
@@ -458,16 +477,58 @@ def sensitivity_figure(indices: dict[str, dict], path: str | Path) -> Path:
     return _save(fig, Path(path))
 
 
-def tune_figures(losses, initial: float, grid_best: float | None, out: str | Path) -> list[Path]:
-    """``loss_curve.png``: the training loss per optimizer step (the last point is
-    the final update's theta), with the initial and the grid search's best loss."""
+#: The loss terms of the tuning figures, with the LossConfig weight of each.
+TUNE_TERMS = (
+    ("feature", None),
+    ("velocity", "velocity_weight"),
+    ("image", "image_weight"),
+    ("torque", "torque_weight"),
+)
+
+
+def tune_series(rows: list[dict], last: dict, weights: dict, initial: dict) -> dict:
+    """The data of the tuning figures from ``history.csv``'s rows and ``last``
+    (the last update's theta: ``loss``, the terms and the tuned quantities), so
+    tests check the data, not the pixels. Returns ``step`` (K+1,), ``loss``
+    (K+1,), ``heldout`` (steps, losses) where evaluated, ``terms`` (each term
+    times its weight, (K+1,): its share of the built-in loss) and ``quantities``
+    (each tuned quantity over its initial value ``initial[name]``, (K+1,))."""
+    all_rows = [*rows, last]
+    col = lambda k: np.asarray([r.get(k, np.nan) for r in all_rows], float)
+    held = [
+        (i, r["heldout_loss"]) for i, r in enumerate(all_rows) if np.isfinite(r.get("heldout_loss", np.nan))
+    ]
+    terms = {}
+    for name, w in TUNE_TERMS:
+        terms[name] = col(name) * (1.0 if w is None else weights[w])
+    return {
+        "step": np.arange(len(all_rows)),
+        "loss": col("loss"),
+        "heldout": (np.asarray([h[0] for h in held], int), np.asarray([h[1] for h in held], float)),
+        "terms": terms,
+        "quantities": {q: col(q) / v for q, v in initial.items()},
+    }
+
+
+def tune_figures(series: dict, initial: float, grid_best: float | None, out: str | Path) -> list[Path]:
+    """Three figures of a tuning run (:func:`tune_series` data) into ``out``:
+
+    - ``loss_curve.png``: the training loss per optimizer step (the last point is
+      the final update's theta), the held-out loss where it was evaluated, the
+      initial and the grid search's best loss;
+    - ``loss_terms.png``: each weighted term of the built-in loss per step;
+    - ``gains.png``: each tuned quantity over its initial value per step.
+    """
     from matplotlib.figure import Figure
 
     out = Path(out)
+    steps, losses = series["step"], series["loss"]
     fig = Figure(figsize=(6.4, 4.0))
     ax = fig.subplots()
-    steps = np.arange(len(losses))
     ax.plot(steps, losses, "o-", ms=3, lw=1.2, label="gradient descent (training batch)")
+    hs, hl = series["heldout"]
+    if len(hs):
+        ax.plot(hs, hl, "s", ms=5, mfc="none", color="tab:green", label="held-out loss")
     ax.axhline(initial, color="0.5", ls=":", lw=1, label=f"initial gains ({initial:.4g})")
     if grid_best is not None:
         ax.axhline(grid_best, color="tab:red", ls="--", lw=1, label=f"grid search best ({grid_best:.4g})")
@@ -478,7 +539,40 @@ def tune_figures(losses, initial: float, grid_best: float | None, out: str | Pat
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Gain tuning through the rollout")
-    return [_save(fig, out / "loss_curve.png")]
+    paths = [_save(fig, out / "loss_curve.png")]
+
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.subplots()
+    markers = "os^v"
+    for (name, values), m in zip(series["terms"].items(), markers, strict=True):
+        shown = np.where(values > 0, values, np.nan)
+        if np.isfinite(shown).any():
+            ax.plot(steps, shown, m + "-", ms=3, lw=1.0, label=name)
+        else:
+            ax.plot([], [], m + "-", label=f"{name} (0 at every step)")
+    ax.set_yscale("log")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("weighted term of the mean episode loss [s]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Built-in loss terms (training batch)")
+    paths.append(_save(fig, out / "loss_terms.png"))
+
+    fig = Figure(figsize=(6.4, 4.4))
+    ax = fig.subplots()
+    q = series["quantities"]
+    styles = ["-", "--", ":", "-."]
+    for i, (name, ratio) in enumerate(q.items()):
+        ax.plot(steps, ratio, styles[(i // 10) % 4], marker="os^vD<>ph*"[i % 10], ms=3, lw=1.0, label=name)
+    ax.set_yscale("log")
+    ax.axhline(1.0, color="0.5", lw=0.8)
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("tuned value / initial value")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, ncol=2 if len(q) > 6 else 1)
+    ax.set_title("Tuned quantities (natural units in history.csv)")
+    paths.append(_save(fig, out / "gains.png"))
+    return paths
 
 
 # --------------------------------------------------------------------------- camera images

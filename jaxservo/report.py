@@ -1,9 +1,12 @@
 """A one-page HTML report of a study folder: ``report.html``, self-contained
 (the configuration as YAML text, the per-condition table and every figure
 embedded as a base64 PNG, each with a link to its file next to the report).
+A design study's report (:func:`design_sections`) shows its design and the
+sensitivity indices of each output instead of the per-condition table.
 
-File I/O only: it takes the summary table (pandas) and the figure files the
-runner wrote; the numbers come from :mod:`jaxservo.stats`.
+File I/O only: it takes the summary table (pandas) or the indices, and the
+figure files the runner wrote; the numbers come from :mod:`jaxservo.stats` and
+:mod:`jaxservo.gsa`.
 """
 
 from __future__ import annotations
@@ -57,13 +60,15 @@ def write_report(
     title: str | None = None,
     config_text: str | None = None,
     notes: list[str] = (),
+    sections: list[tuple[str, str]] = (),
 ) -> Path:
     """Write ``out/report.html``: ``title`` (default: the folder's name), the
     configuration (``config_text``, default ``out/config.yaml``'s text), the
-    table ``table`` (pandas, see :func:`table_html`; None: left out), every
-    figure of ``figures`` (paths of PNG files; a bare file name is in ``out``)
-    embedded in base64 with a link to the file, and ``notes`` (lines of text).
-    Returns the path (written atomically)."""
+    table ``table`` (pandas, see :func:`table_html`; None: left out), the
+    ``sections`` (``(heading, HTML body)`` pairs, e.g. :func:`design_sections`),
+    every figure of ``figures`` (paths of PNG files; a bare file name is in
+    ``out``) embedded in base64 with a link to the file, and ``notes`` (lines
+    of text). Returns the path (written atomically)."""
     out = Path(out)
     if config_text is None:
         cfg = out / "config.yaml"
@@ -78,6 +83,8 @@ def write_report(
     parts += [f"<p>{html.escape(n)}</p>" for n in notes]
     if table is not None:
         parts += ["<h2>Per-condition summary</h2>", table_html(table)]
+    for heading, body in sections:
+        parts += [f"<h2>{html.escape(heading)}</h2>", body]
     if figures:
         parts.append("<h2>Figures</h2>")
     for f in figures:
@@ -91,3 +98,58 @@ def write_report(
         )
     parts += ["<h2>Configuration</h2>", f"<pre>{html.escape(config_text)}</pre>", "</body></html>"]
     return atomic_write_text(out / REPORT, "\n".join(parts) + "\n")
+
+
+#: How a design report names each method.
+DESIGN_METHODS = {
+    "sobol": "Sobol' indices (Saltelli sampling; first-order S1, total ST)",
+    "morris": "Morris elementary effects (mu, mu* = mu_star, sigma)",
+}
+
+
+def design_sections(design: dict, digits: int = 3) -> list[tuple[str, str]]:
+    """The sections of a design study's report (for :func:`write_report`) from
+    its ``indices.json`` content ``design``: the design (method, base samples
+    or trajectories, rows, factors with their ranges, the intervals'
+    confidence level and resamples) and, per output, its indices table (the
+    columns of ``indices.csv``: one row per factor, ``digits`` significant
+    figures, :func:`jaxservo.stats.format_sig`) or the note saying why they
+    are NaN (a constant output). NaN indices may be None (JSON's null)."""
+    import numpy as np
+    import pandas as pd
+
+    method = design["method"]
+    factors = design["factors"]
+    d = len(factors)
+    if method == "sobol":
+        size = f"N = {design['samples']} base samples, N (D + 2) = {design['episodes']} episodes"
+    else:
+        levels = f" on {design['levels']} levels" if "levels" in design else ""
+        size = f"r = {design['samples']} trajectories{levels}, r (D + 1) = {design['episodes']} episodes"
+    conf = float(design["conf_level"])
+    items = [
+        ("method", DESIGN_METHODS.get(method, method)),
+        ("size", f"{size} (D = {d} factors)"),
+        ("intervals", f"*_conf: half-width of the {format_sig(100 * conf)} % bootstrap interval"
+         f" ({design['bootstrap']} resamples)" + ("; mu has none" if method == "morris" else "")),
+    ]  # fmt: skip
+    body = "<ul>" + "".join(f"<li>{k}: {html.escape(v)}</li>" for k, v in items) + "</ul>"
+    ranges = pd.DataFrame({"factor": list(factors), "low": [float(lo) for lo, _ in factors.values()],
+                           "high": [float(hi) for _, hi in factors.values()]})  # fmt: skip
+    out = [("Design", body + "\n" + table_html(ranges, digits=digits))]
+    parts = []
+    for output, r in design["outputs"].items():
+        keys = [k for k in r if isinstance(r[k], list) and k != "names"]
+        head = f"n = {r['n']}, mean {format_sig(_num(r['mean']), digits)}, std {format_sig(_num(r['std']), digits)}"
+        parts += [f"<h3>{html.escape(output)}</h3>", f"<p>{html.escape(head)}</p>"]
+        if r.get("note"):
+            parts.append(f'<p class="note">{html.escape(output)}: {html.escape(r["note"])} (indices NaN)</p>')
+            continue
+        t = pd.DataFrame({"factor": r["names"], **{k: np.asarray(r[k], np.float64) for k in keys}})
+        parts.append(table_html(t, digits=digits))
+    out.append(("Sensitivity indices", "\n".join(parts)))
+    return out
+
+
+def _num(x) -> float:
+    return float("nan") if x is None else float(x)

@@ -86,7 +86,13 @@ class RunConfig:
       v_max, w_max_deg: camera twist saturation [m/s], [deg/s].
       continuity_rate: the continuity term's rate ``mu`` [1/s] (a per-episode
         value, ``episode.mu``), or null.
+      damping_max: the arm's largest damping of its camera Jacobian's inverse
+        (:class:`jaxservo.ArmSettings`; the arm backend only).
       settle_px: settling band on the largest vertex pixel error [px].
+      settle_dwell_s: settling dwell [s]: an episode settled when the error
+        stayed inside the band for at least this long up to its end (so an
+        error that only enters the band in the last frames is not settled;
+        :func:`jaxservo.vision_law.settling`).
       joint_limits: enforce joint limits as constraints (not differentiable)
         instead of flagging them.
       compare_rules: also run the same episode under each rule of
@@ -127,7 +133,9 @@ class RunConfig:
     v_max: float = 0.25
     w_max_deg: float = 30.0
     continuity_rate: float | None = None
+    damping_max: float = 0.05
     settle_px: float = 1.0
+    settle_dwell_s: float = 0.5
     joint_limits: bool = False
     compare_rules: bool = True
     lens: LensConfig | None = None
@@ -185,7 +193,9 @@ class RunConfig:
             "a positive rate or null",
             self.continuity_rate,
         )
+        require(self.damping_max >= 0, p + "damping_max", "a damping >= 0", self.damping_max)
         require(self.settle_px > 0, p + "settle_px", "a positive band [px]", self.settle_px)
+        require(self.settle_dwell_s >= 0, p + "settle_dwell_s", "a dwell >= 0 s", self.settle_dwell_s)
         self.gain.check(p + "gain.")
         if self.lens is not None:
             self.lens.check(p + "lens.")
@@ -202,6 +212,7 @@ class RunConfig:
             rate=self.camera_rate,
             threshold=threshold,
             settle_px=self.settle_px,
+            settle_dwell_s=self.settle_dwell_s,
             v_max=self.v_max,
             w_max=math.radians(self.w_max_deg),
             depth_method=self.depth_method,
@@ -209,7 +220,7 @@ class RunConfig:
 
     def settings(self) -> ArmSettings:
         """The arm's loop settings of this scenario."""
-        return ArmSettings(vision=self.vision())
+        return ArmSettings(vision=self.vision(), damping_max=self.damping_max)
 
     def frame_period(self, dt: float | None = None) -> float:
         """The camera frame period [s]: whole physics steps of ``dt`` (default
@@ -444,6 +455,7 @@ def summarize(r: ArmRollout, arm: Arm) -> dict:
     return {
         "final_pixel_error_px": float(r.final_pixel_error),
         "settled": bool(r.settled),
+        "in_band_at_end": bool(r.in_band_at_end),
         "settling_time_s": float(r.settling_time),
         "velocity_settling_time_s": velocity_settling_time(h.t, h.v_ee),
         "initial_pixel_error_px": float(h.pixel_error[0]),
@@ -523,6 +535,7 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
                 if k
                 in (
                     "settled",
+                    "in_band_at_end",
                     "settling_time_s",
                     "velocity_settling_time_s",
                     "final_pixel_error_px",
@@ -535,13 +548,23 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     return summary, main
 
 
+def late_note(s: dict) -> str:
+    """The note of a summary whose error is in the band at the end, but not for
+    the dwell (``settle_dwell_s``)."""
+    return (
+        " (in the band only at the end: too late to tell)"
+        if s.get("in_band_at_end") and not s["settled"]
+        else ""
+    )
+
+
 def format_summary(summary: dict) -> str:
     """A short text table of a run's summary."""
     s = summary
     lines = [
         f"camera {s['scenario']['camera_rate_effective_hz']:.2f} Hz, {s['scenario']['steps_per_frame']} physics steps per frame",
         f"pixel error: {s['initial_pixel_error_px']:.1f} px -> {s['final_pixel_error_px']:.2f} px"
-        f" (settled: {s['settled']}, in {s['settling_time_s']:.2f} s; end-effector at rest after"
+        f" (settled: {s['settled']}{late_note(s)}, in {s['settling_time_s']:.2f} s; end-effector at rest after"
         f" {s['velocity_settling_time_s']:.2f} s; paper: about {s['paper_settling_time_s']:.0f} s)",
         f"peak end-effector speed {s['peak_ee_speed_m_s'] * 1000:.1f} mm/s, rate {s['peak_ee_rate_deg_s']:.1f} deg/s",
         "peak torques [N m]: " + ", ".join(f"{t:.1f}" for t in s["peak_torque_Nm"]),

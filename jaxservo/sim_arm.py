@@ -67,7 +67,7 @@ class ArmSettings(NamedTuple):
 
     Attributes:
       vision: the vision law (:class:`jaxservo.VisionSettings`: camera rate,
-        saturation, pseudo-inverse, depth method, settling band, controller);
+        saturation, pseudo-inverse, depth method, settling band and dwell, controller);
         a frame lasts ``round(1 / (vision.rate dt))`` physics steps (30 Hz at
         1 kHz: 33 steps, an effective 30.3 Hz).
       w0, damping_max: damped inverse of the camera Jacobian; damping starts
@@ -168,7 +168,8 @@ class ArmRollout(NamedTuple):
 
     history: ArmHistory
     final_pixel_error: Array  # () [px]
-    settled: Array  # () the final pixel error is inside the settling band
+    settled: Array  # () the pixel error stayed in the band (vision.settle_px) for vision.settle_dwell_s up to the end
+    in_band_at_end: Array  # () the final pixel error is inside the band (for the dwell or not)
     settling_time: Array  # () [s] from which the error stays in the band (inf if not settled)
     left_image: Array  # () a vertex left the image in some frame
     joint_limit: Array  # () some joint left its range at some physics step
@@ -313,12 +314,13 @@ def rollout(
     flags0 = (no, no, no, jnp.zeros((), jnp.int32))
     body = jax.checkpoint(frame, prevent_cse=False) if settings.remat else frame
     (_, _, _, flags), hist = jax.lax.scan(body, (d0, pi0, vs0, flags0), (keys, jnp.arange(frames)))
-    settled, t_settle = settling(hist.pixel_error, settings.vision.settle_px, frame_dt)
+    st = settling(hist.pixel_error, settings.vision.settle_px, frame_dt, settings.vision.settle_dwell_s)
     return ArmRollout(
         history=hist,
         final_pixel_error=hist.pixel_error[-1],
-        settled=settled,
-        settling_time=t_settle,
+        settled=st.settled,
+        in_band_at_end=st.in_band_at_end,
+        settling_time=st.time,
         left_image=flags[0],
         joint_limit=flags[1],
         singular=flags[2],

@@ -138,7 +138,8 @@ class Rollout(NamedTuple):
 
     history: History
     final_pixel_error: Array  # () [px]
-    settled: Array  # () the final pixel error is inside the settling band (settings.vision.settle_px)
+    settled: Array  # () the pixel error stayed in the band (vision.settle_px) for vision.settle_dwell_s up to the end
+    in_band_at_end: Array  # () the final pixel error is inside the band (for the dwell or not)
     settling_time: Array  # () [s] from which the error stays in the band (inf if not settled)
     converged: Array  # () bool, the threshold stop was reached (|e|^2 < settings.vision.threshold)
     converged_step: Array  # () int32, first step with |e|^2 < threshold (steps if never)
@@ -213,12 +214,13 @@ def rollout(
     step = jax.checkpoint(body, prevent_cse=False) if settings.remat else body
     (_, state), hist = jax.lax.scan(step, (T0, state0), (keys, jnp.arange(steps)))
     first = jnp.where(state.done, jnp.sum(hist.active.astype(jnp.int32)), steps)
-    settled, t_settle = vl.settling(hist.pixel_error, law.settle_px, dt)
+    st = vl.settling(hist.pixel_error, law.settle_px, dt, law.settle_dwell_s)
     return Rollout(
         history=hist,
         final_pixel_error=hist.pixel_error[-1],
-        settled=settled,
-        settling_time=t_settle,
+        settled=st.settled,
+        in_band_at_end=st.in_band_at_end,
+        settling_time=st.time,
         converged=state.done,
         converged_step=first,
     )

@@ -71,7 +71,10 @@ def error_summary(x) -> dict:
 def condition_summary(df):
     """One row per condition (pandas): episodes, valid starts, success rate with its
     95 % Wilson interval, median and 90th-percentile settling time of the converged
-    episodes, and medians of the final pixel error and depth errors."""
+    episodes (settled for the dwell, ``scenario.settle_dwell_s``), the valid
+    starts in the band at the last frame but not for the dwell
+    (``in_band_only_at_end``: too late to tell), and medians of the final pixel
+    error and depth errors."""
     import pandas as pd
 
     rows = []
@@ -79,6 +82,13 @@ def condition_summary(df):
         ok = g[g["start_ok"]]
         conv = ok[ok["converged"]]
         n, k = len(ok), int(ok["converged"].sum())
+        # In the band at the last frame, but not for the dwell (tables from
+        # before the column: none known).
+        late = (
+            ok["in_band_at_end"].to_numpy(bool) & ~ok["converged"].to_numpy(bool)
+            if "in_band_at_end" in ok
+            else []
+        )
         lo, hi = wilson_interval(k, n)
         t = conv["settling_time_s"].to_numpy()
         row = {name: g[name].iloc[0] for name in CONDITION_COLUMNS}
@@ -87,6 +97,7 @@ def condition_summary(df):
             episodes=len(g),
             valid_starts=n,
             converged=k,
+            in_band_only_at_end=int(np.sum(late)),
             success_rate=k / n if n else np.nan,
             success_lo=float(lo),
             success_hi=float(hi),
@@ -136,9 +147,18 @@ def format_sig(x, digits: int = 3) -> str:
 def summary_columns(s) -> list[str]:
     """The columns of the text summary of :func:`condition_summary`'s table ``s``:
     the condition, the factors that vary, the success rate and its interval, the
-    settling times and the median errors."""
+    valid starts in the band only at the end (not for the dwell), the settling
+    times and the median errors."""
     varying = [c for c in CONDITION_COLUMNS if s[c].nunique() > 1]
-    cols = ["condition", *varying, "valid_starts", "success_rate", "success_lo", "success_hi"]
+    cols = [
+        "condition",
+        *varying,
+        "valid_starts",
+        "success_rate",
+        "success_lo",
+        "success_hi",
+        "in_band_only_at_end",
+    ]
     return cols + ["settling_median_s", "settling_p90_s", "final_error_median_px", "depth_error_first_median"]
 
 

@@ -731,17 +731,20 @@ class BackendRun(NamedTuple):
 
 
 def backend_rollout(
-    backend: str, sc: Scenario, s: RunConfig, episode, key: Array, *, remat: bool = False
+    backend: str, sc: Scenario, s: RunConfig, episode, key: Array, *, remat: bool = False, settings=None
 ) -> BackendRun:
     """Roll out ``episode`` (an :class:`jaxservo.Episode` on ``camera``, an
     :class:`jaxservo.ArmEpisode` on ``arm``) under scenario ``s``'s loop: the one
     path of the studies and the tuning to both simulators. Their histories
-    share the per-frame names (:data:`jaxservo.vision_law.FRAME_FIELDS`)."""
+    share the per-frame names (:data:`jaxservo.vision_law.FRAME_FIELDS`).
+    ``settings``: the loop settings to use instead of the scenario's (an
+    :class:`jaxservo.ArmSettings` or :class:`jaxservo.ServoSettings`, e.g. with
+    traced saturation limits; ``remat`` is then theirs)."""
     if backend == "arm":
-        settings = s.settings()._replace(remat=remat)
+        settings = s.settings()._replace(remat=remat) if settings is None else settings
         r = arm_rollout(sc.arm, sc.target, episode, key, frames=s.frames(sc.arm), settings=settings)
         return BackendRun(r, settings.steps_per_frame(sc.arm.dt) * sc.arm.dt)
-    settings = camera_settings(s)._replace(remat=remat)
+    settings = camera_settings(s)._replace(remat=remat) if settings is None else settings
     r = camera_rollout(sc.arm.camera, sc.target, episode, key, steps=camera_steps(s), settings=settings)
     return BackendRun(r, settings.dt)
 
@@ -780,7 +783,7 @@ def episode_metrics(cfg: StudyConfig, sc: Scenario, conds: dict, index: Array) -
     episode = backend_episode(cfg.backend, sc, d.offset, d.R_off, d.q0, **fields)
     r, frame_dt = backend_rollout(cfg.backend, sc, cfg.scenario, episode, d.noise_key)
     h = r.history
-    settled, t_settle = settling(h.true_pixel_error, cfg.scenario.settle_px, frame_dt)
+    st = settling(h.true_pixel_error, cfg.scenario.settle_px, frame_dt, cfg.scenario.settle_dwell_s)
     rms, mx, first, invalid = _depth_stats(h.z_est, h.z_true, h.z_valid)
     angle = jnp.arccos(jnp.clip(0.5 * (jnp.trace(d.R_off) - 1.0), -1.0, 1.0))
     nan = jnp.full((), jnp.nan, h.pixel_error.dtype)
@@ -791,8 +794,9 @@ def episode_metrics(cfg: StudyConfig, sc: Scenario, conds: dict, index: Array) -
         offset_z_m=d.offset[2],
         initial_rotation_deg=jnp.degrees(angle),
         start_ok=d.start_ok,
-        converged=settled & d.start_ok,
-        settling_time_s=t_settle,
+        converged=st.settled & d.start_ok,
+        in_band_at_end=st.in_band_at_end & d.start_ok,
+        settling_time_s=st.time,
         initial_pixel_error_px=h.pixel_error[0],
         final_pixel_error_px=h.pixel_error[-1],
         final_true_pixel_error_px=h.true_pixel_error[-1],
@@ -820,9 +824,13 @@ METRIC_DOCS = {
     "offset_z_m": "see offset_x_m (negative: farther from the target)",
     "initial_rotation_deg": "angle of the initial camera rotation relative to the desired one",
     "start_ok": "an initial pose was found (in view; reached by IK on the arm); if false, ignore the row",
-    "converged": "start_ok and the exact image's largest vertex error |uv - uv*| ends inside the settling band"
-    " (scenario.settle_px): the camera reached the desired pose, whatever the measurement noise",
-    "settling_time_s": "time from which that error stays inside the band (inf if it ends outside)",
+    "converged": "start_ok and the exact image's largest vertex error |uv - uv*| stayed inside the settling band"
+    " (scenario.settle_px) for at least the dwell (scenario.settle_dwell_s) up to the episode's end: the camera"
+    " reached the desired pose, whatever the measurement noise",
+    "in_band_at_end": "start_ok and the exact image's error is inside the band at the last frame, whether or not"
+    " for the dwell; in_band_at_end & ~converged: entered the band too late to tell",
+    "settling_time_s": "time from which that error stays inside the band (inf if it did not stay inside for the"
+    " dwell, scenario.settle_dwell_s, up to the end)",
     "initial_pixel_error_px": "largest vertex error |uv - uv*| of the first measured image",
     "final_pixel_error_px": "the same, of the last measured image (rounding and noise included)",
     "final_true_pixel_error_px": "the same, of the last exact image (no rounding, no noise)",

@@ -15,7 +15,9 @@ A study with a design (:class:`jaxservo.study.DesignConfig`) writes, instead of
 the per-condition summary and its plots (one condition per episode),
 ``indices.json``, ``indices.csv`` and ``indices.txt`` (the sensitivity indices
 of each output, :func:`design_indices`), ``sensitivity_indices.png``
-(:func:`jaxservo.plots.sensitivity_figure`) and ``summary.json``.
+(:func:`jaxservo.plots.sensitivity_figure`), ``summary.json`` and
+``report.html`` (config, design, indices per output, figure:
+:func:`jaxservo.report.design_sections`).
 
 Chunk ``k`` holds episodes ``[k S, (k + 1) S)`` (S = ``chunk_size``). With P
 processes (``jax.distributed``), process p runs the chunks with ``k % P == p``;
@@ -386,27 +388,29 @@ def design_indices(cfg: StudyConfig, df) -> dict[str, dict]:
 
 
 def _finish_design(cfg: StudyConfig, out: Path, df, *, timing, devices: int, processes: int) -> dict:
-    """:func:`finish` of a design study: the indices files, their figure, summary.json."""
+    """:func:`finish` of a design study: the indices files, their figure,
+    report.html, summary.json."""
     import pandas as pd
 
     from jaxservo.plots import sensitivity_figure
+    from jaxservo.report import design_sections, write_report
 
     failed: list[str] = []
-    indices, text, figures = None, "", []
+    indices, text, figures, design = None, "", [], None
+    ok = df["start_ok"].to_numpy(bool)
     try:
         indices = design_indices(cfg, df)
-        write_json(
-            out / "indices.json",
-            {
-                "method": cfg.design.method,
-                "samples": cfg.design.samples,
-                "episodes": cfg.n_episodes,
-                "conf_level": cfg.design.conf_level,
-                "bootstrap": cfg.design.bootstrap,
-                "factors": {k: list(v) for k, v in cfg.design.factors.bounds().items()},
-                "outputs": indices,
-            },
-        )
+        design = {
+            "method": cfg.design.method,
+            "samples": cfg.design.samples,
+            **({"levels": cfg.design.levels} if cfg.design.method == "morris" else {}),
+            "episodes": cfg.n_episodes,
+            "conf_level": cfg.design.conf_level,
+            "bootstrap": cfg.design.bootstrap,
+            "factors": {k: list(v) for k, v in cfg.design.factors.bounds().items()},
+            "outputs": indices,
+        }
+        write_json(out / "indices.json", design)
         with atomic_open(out / "indices.csv", "w") as f:
             pd.DataFrame(gsa.indices_rows(indices)).to_csv(f, index=False)
         text = gsa.format_indices(indices)
@@ -418,7 +422,21 @@ def _finish_design(cfg: StudyConfig, out: Path, df, *, timing, devices: int, pro
             figures = [sensitivity_figure(indices, out / "sensitivity_indices.png")]
         except Exception as e:
             failed.append(f"the figures: {type(e).__name__}: {e}")
-    ok = df["start_ok"].to_numpy(bool)
+        try:
+            conv = df["converged"].to_numpy(bool)[ok]
+            write_report(
+                out,
+                None,
+                figures,
+                title=f"Design study {cfg.name} ({cfg.backend}, {cfg.design.method}, {cfg.n_episodes} episodes)",
+                notes=[
+                    f"{int(ok.sum())} valid starts of {cfg.n_episodes} episodes, {int(conv.sum())} converged;"
+                    " the indices use every episode (indices.json, indices.csv, indices.txt)."
+                ],
+                sections=design_sections(design),
+            )
+        except Exception as e:
+            failed.append(f"the report: {type(e).__name__}: {e}")
     summary = {
         "name": cfg.name,
         "backend": cfg.backend,

@@ -1,13 +1,20 @@
 """Gradient-based gain tuning through the rollout: the configuration, the
 parameterisation of the gains, the differentiable loss and its masked gradient.
 
-The tuned parameters ``theta`` are logarithms, so every gain stays positive:
+The tuned parameters ``theta`` are logarithms of positive quantities
+(:func:`quantities`), so every gain stays positive:
 
 - the vision gain, ``constant`` (``log lambda``) or ``adaptive``
   (``log linf``, ``log (l0 - linf)``, ``log l0'``, so ``l0 > linf``);
 - on the arm, optionally the inner PI loop: ``scale`` (``log`` of one factor
   on the scenario's ``kp`` and one on its ``ki``) or ``per_joint`` (``log kp_j``,
-  ``log ki_j``).
+  ``log ki_j``);
+- optionally loop values (``also_tune``): the continuity rate, the twist
+  saturation limits, the arm's Jacobian damping.
+
+A bounded quantity (:class:`BoundConfig`) has an unconstrained coordinate
+mapped smoothly onto its bounds instead (box constraints by reparameterisation).
+The loss is built in or the user's (:data:`LossFn`).
 
 The loss of one episode is a sum of time integrals, each in seconds
 (:func:`episode_loss`); the batch loss is their mean over the scenarios whose
@@ -21,7 +28,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal, NamedTuple
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +41,7 @@ from jaxservo.ibvs import Gain
 from jaxservo.joint_control import PIGains
 from jaxservo.scenario import GainConfig, RunConfig, Scenario
 from jaxservo.sim_camera import Episode
-from jaxservo.study import PoseSampling, backend_episode, backend_rollout, initial_pose
+from jaxservo.study import PoseSampling, backend_episode, backend_rollout, camera_settings, initial_pose
 from jaxservo.vision_law import settling
 
 Array = jax.Array
@@ -169,6 +177,34 @@ class BaselineConfig:
         )
 
 
+#: Loop values besides the gains that ``TuneConfig.also_tune`` may add to the
+#: tuned parameters, by the :class:`jaxservo.RunConfig` field each replaces: the
+#: continuity term's rate [1/s] (the scenario must have one), the twist
+#: saturation [m/s], [deg/s], and the arm's largest damping of its camera
+#: Jacobian's inverse (arm only).
+LOOP_PARAMS = ("continuity_rate", "v_max", "w_max_deg", "damping_max")
+
+
+@dataclasses.dataclass(frozen=True)
+class BoundConfig:
+    """A box constraint on one tuned quantity, in its natural units, kept by
+    reparameterisation (no projection, no penalty): ``log x`` is a smooth map of
+    an unconstrained coordinate onto ``(log low, log high)`` with slope 1 away
+    from the bounds (see :func:`jaxservo.tune.param_names`).
+
+    Attributes:
+      param: the quantity (a name of :func:`jaxservo.tune.quantities`: ``lambda``,
+        ``linf``, ``l0_minus_linf``, ``l0_slope``, ``kp_scale``, ``ki_scale``,
+        ``kp_1`` ... ``ki_6``, or an ``also_tune`` name).
+      low, high: the bounds (> 0; null: none on that side); the initial value
+        must lie strictly inside.
+    """
+
+    param: str = "lambda"
+    low: float | None = None
+    high: float | None = None
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
     """Gain tuning by gradient descent through the rollout. The defaults are
@@ -195,6 +231,14 @@ class TuneConfig:
         initial gain must have ``l0 > linf`` and ``l0_slope > 0``).
       tune_pi: ``none``, ``scale`` (one factor on all ``kp``, one on all ``ki``)
         or ``per_joint`` (the twelve gains); arm backend only.
+      also_tune: loop values tuned with the gains (:data:`LOOP_PARAMS`), each
+        from the scenario's value; ``damping_max`` on the arm only,
+        ``continuity_rate`` when the scenario has one. The velocity term of the
+        loss stays scaled by the scenario's (initial) saturation limits.
+      bounds: box constraints on tuned quantities (:class:`BoundConfig`); the
+        grid, the random search and CMA-ES search inside them too.
+      early_stop: stop when the held-out loss has not improved for this many
+        held-out evaluations in a row (0: never; needs ``heldout_every > 0``).
       loss: the loss weights.
       optimizer: the optax optimizer and its number of steps.
       gradient: ``reverse`` (``jax.grad`` with per-frame rematerialisation) or
@@ -217,6 +261,9 @@ class TuneConfig:
     heldout_every: int = 0
     gain_form: Literal["constant", "adaptive"] = "constant"
     tune_pi: Literal["none", "scale", "per_joint"] = "scale"
+    also_tune: tuple[Literal["continuity_rate", "v_max", "w_max_deg", "damping_max"], ...] = ()
+    bounds: tuple[BoundConfig, ...] = ()
+    early_stop: int = 0
     loss: LossConfig = LossConfig()
     optimizer: OptimizerConfig = OptimizerConfig()
     gradient: Literal["reverse", "forward"] = "reverse"
@@ -273,65 +320,169 @@ class TuneConfig:
             " near fronto-parallel views, where two roots nearly coincide (use float64 or 'refine')",
             self.scenario.depth_method,
         )
+        self._check_loop(p)
+        self._check_bounds(p)
         self.grid.check(p + "grid.", len(param_names(self)))
         self.baselines.check(p + "baselines.")
+
+    def _check_loop(self, p: str) -> None:
+        require(0 <= self.early_stop <= 10000, p + "early_stop", "an integer in [0, 10000]", self.early_stop)
+        require(
+            self.early_stop == 0 or self.heldout_every > 0,
+            p + "early_stop",
+            "0 unless heldout_every > 0 (it stops on the held-out loss)",
+            self.early_stop,
+        )
+        for i, name in enumerate(self.also_tune):
+            f = f"{p}also_tune[{i}]"
+            require(name not in self.also_tune[:i], f, "each loop value once", name)
+            require(
+                name != "damping_max" or self.backend == "arm",
+                f,
+                "not damping_max on the camera backend (it has no Jacobian to invert)",
+                name,
+            )
+            require(
+                name != "continuity_rate" or self.scenario.continuity_rate is not None,
+                f,
+                "not continuity_rate while scenario.continuity_rate is null (set the initial rate there)",
+                name,
+            )
+
+    def _check_bounds(self, p: str) -> None:
+        q = dict(quantities(self))
+        seen: list[str] = []
+        for i, b in enumerate(self.bounds):
+            f = f"{p}bounds[{i}]."
+            require(b.param in q, f + "param", "a tuned quantity: " + ", ".join(q), b.param)
+            require(b.param not in seen, f + "param", "each quantity bounded once", b.param)
+            seen.append(b.param)
+            require(b.low is not None or b.high is not None, f + "low", "a bound on at least one side", b.low)
+            for side in ("low", "high"):
+                x = getattr(b, side)
+                require(x is None or (math.isfinite(x) and x > 0), f + side, "a bound > 0 or null", x)
+            if b.low is not None and b.high is not None:
+                require(b.low < b.high, f + "high", f"a bound above low ({b.low:g})", b.high)
+            v = q[b.param]
+            require(b.low is None or b.low < v, f + "low", f"a bound below the initial value {v:g}", b.low)
+            require(
+                b.high is None or v < b.high, f + "high", f"a bound above the initial value {v:g}", b.high
+            )
 
 
 # --- parameters -------------------------------------------------------------------
 
 
-def param_names(cfg: TuneConfig) -> tuple[str, ...]:
-    """Names of the entries of ``theta`` (all logarithms of positive gains)."""
-    names = (
-        ("log_lambda",) if cfg.gain_form == "constant" else ("log_linf", "log_l0_minus_linf", "log_l0_slope")
-    )
+def quantities(cfg: TuneConfig) -> tuple[tuple[str, float], ...]:
+    """The tuned quantities in natural units, in ``theta``'s order: ``(name,
+    initial value)``. Names: ``lambda`` (constant form) or ``linf``,
+    ``l0_minus_linf``, ``l0_slope`` (adaptive); ``kp_scale``, ``ki_scale``
+    (``tune_pi: scale``) or ``kp_1`` ... ``kp_6``, ``ki_1`` ... ``ki_6``
+    (``per_joint``); then the ``also_tune`` names (:data:`LOOP_PARAMS`). Every
+    one is positive."""
+    s, g = cfg.scenario, cfg.scenario.gain
+    if cfg.gain_form == "constant":
+        q = [("lambda", g.linf)]
+    else:
+        q = [("linf", g.linf), ("l0_minus_linf", g.l0 - g.linf), ("l0_slope", g.l0_slope)]
     if cfg.tune_pi == "scale":
-        names += ("log_kp_scale", "log_ki_scale")
+        q += [("kp_scale", 1.0), ("ki_scale", 1.0)]
     elif cfg.tune_pi == "per_joint":
-        names += tuple(f"log_kp_{j + 1}" for j in range(6)) + tuple(f"log_ki_{j + 1}" for j in range(6))
-    return names
+        q += [(f"kp_{j + 1}", k) for j, k in enumerate(s.kp)] + [
+            (f"ki_{j + 1}", k) for j, k in enumerate(s.ki)
+        ]
+    q += [(name, getattr(s, name)) for name in cfg.also_tune]
+    return tuple((n, float(v)) for n, v in q)
+
+
+def _bounds(cfg: TuneConfig) -> list[tuple[float | None, float | None]]:
+    """(log low, log high) per entry of ``theta`` (None: unbounded that side)."""
+    by = {b.param: b for b in cfg.bounds}
+    log = lambda x: None if x is None else math.log(x)
+    return [(log(by[n].low), log(by[n].high)) if n in by else (None, None) for n, _ in quantities(cfg)]
+
+
+def _to_log(u, a, b):
+    """``log x`` of the unconstrained coordinate ``u`` under the bounds ``(a, b)``
+    of ``log x`` (None: none): the identity without bounds; ``a + softplus(u - a)``
+    or ``b - softplus(b - u)`` with one; ``c + h tanh((u - c) / h)`` (``c, h``
+    the midpoint and half-width) with both. Each has slope 1 where the bounds are
+    far, so a learning rate means the same with and without them."""
+    if a is None and b is None:
+        return u
+    if b is None:
+        return a + jax.nn.softplus(u - a)
+    if a is None:
+        return b - jax.nn.softplus(b - u)
+    c, h = 0.5 * (a + b), 0.5 * (b - a)
+    return c + h * jnp.tanh((u - c) / h)
+
+
+def _from_log(y: float, a, b) -> float:
+    """The inverse of :func:`_to_log` (NumPy floats; ``y`` strictly inside the bounds)."""
+    if a is None and b is None:
+        return y
+    if b is None:
+        return a + math.log(math.expm1(y - a))
+    if a is None:
+        return b - math.log(math.expm1(b - y))
+    c, h = 0.5 * (a + b), 0.5 * (b - a)
+    return c + h * math.atanh((y - c) / h)
+
+
+def param_names(cfg: TuneConfig) -> tuple[str, ...]:
+    """Names of the entries of ``theta``: ``log_<quantity>`` (the logarithm of a
+    positive quantity, :func:`quantities`) or, for a bounded one,
+    ``bounded_log_<quantity>`` (the unconstrained coordinate of its logarithm,
+    :class:`BoundConfig`)."""
+    bounded = {b.param for b in cfg.bounds}
+    return tuple(("bounded_log_" if n in bounded else "log_") + n for n, _ in quantities(cfg))
 
 
 def initial_params(cfg: TuneConfig) -> np.ndarray:
-    """``theta`` of the scenario's gains (float64 numpy)."""
-    g = cfg.scenario.gain
-    if cfg.gain_form == "constant":
-        th = [math.log(g.linf)]
-    else:
-        th = [math.log(g.linf), math.log(g.l0 - g.linf), math.log(g.l0_slope)]
-    if cfg.tune_pi == "scale":
-        th += [0.0, 0.0]
-    elif cfg.tune_pi == "per_joint":
-        th += [math.log(k) for k in cfg.scenario.kp] + [math.log(k) for k in cfg.scenario.ki]
+    """``theta`` (P,) of the scenario's gains (float64 numpy)."""
+    th = [_from_log(math.log(v), a, b) for (_, v), (a, b) in zip(quantities(cfg), _bounds(cfg), strict=True)]
     return np.asarray(th, np.float64)
 
 
+def values(cfg: TuneConfig, theta: Array) -> dict[str, Array]:
+    """The tuned quantities (:func:`quantities`) of ``theta`` in natural units
+    (differentiable): ``exp`` of the (bounded) logarithms."""
+    out = {}
+    for i, ((name, _), (a, b)) in enumerate(zip(quantities(cfg), _bounds(cfg), strict=True)):
+        out[name] = jnp.exp(_to_log(theta[i], a, b))
+    return out
+
+
 class Gains(NamedTuple):
-    """The gains that ``theta`` stands for."""
+    """The loop values that ``theta`` stands for (:func:`gains`)."""
 
     vision: Gain
     pi: PIGains
+    loop: dict  # the also_tune values by name (RunConfig units: continuity_rate [1/s], v_max [m/s], ...)
 
 
 def gains(cfg: TuneConfig, theta: Array) -> Gains:
-    """The vision gain and the PI gains (6,) of ``theta`` (differentiable)."""
-    e = jnp.exp(theta)
+    """The vision gain, the PI gains (6,) and the ``also_tune`` loop values of
+    ``theta`` (differentiable); what is not tuned is the scenario's."""
+    x = values(cfg, theta)
     if cfg.gain_form == "constant":
-        vision, rest = Gain(e[0], e[0], jnp.zeros_like(e[0])), e[1:]
+        vision = Gain(x["lambda"], x["lambda"], jnp.zeros_like(x["lambda"]))
     else:
-        vision, rest = Gain(e[0] + e[1], e[0], e[2]), e[3:]
+        vision = Gain(x["linf"] + x["l0_minus_linf"], x["linf"], x["l0_slope"])
     kp = jnp.asarray(cfg.scenario.kp, theta.dtype)
     ki = jnp.asarray(cfg.scenario.ki, theta.dtype)
     if cfg.tune_pi == "scale":
-        kp, ki = kp * rest[0], ki * rest[1]
+        kp, ki = kp * x["kp_scale"], ki * x["ki_scale"]
     elif cfg.tune_pi == "per_joint":
-        kp, ki = rest[:6], rest[6:]
-    return Gains(vision, PIGains(kp, ki))
+        kp = jnp.stack([x[f"kp_{j + 1}"] for j in range(6)])
+        ki = jnp.stack([x[f"ki_{j + 1}"] for j in range(6)])
+    return Gains(vision, PIGains(kp, ki), {n: x[n] for n in cfg.also_tune})
 
 
 def natural(cfg: TuneConfig, theta) -> dict:
     """``theta`` as the config fields it replaces (plain floats): ``gain`` (a
-    :class:`GainConfig` mapping), ``kp``, ``ki``."""
+    :class:`GainConfig` mapping), ``kp``, ``ki`` and each ``also_tune`` field."""
     g = gains(cfg, jnp.asarray(np.asarray(theta, np.float64)))
     f = lambda x: [float(v) for v in np.atleast_1d(np.asarray(x))]
     return {
@@ -342,6 +493,7 @@ def natural(cfg: TuneConfig, theta) -> dict:
         },
         "kp": f(g.pi.kp),
         "ki": f(g.pi.ki),
+        **{n: float(v) for n, v in g.loop.items()},
     }
 
 
@@ -350,23 +502,45 @@ def tuned_scenario(cfg: TuneConfig, theta) -> RunConfig:
     n = natural(cfg, theta)
     g = n["gain"]
     gain = GainConfig(l0=max(g["l0"], g["linf"]), linf=g["linf"], l0_slope=g["l0_slope"])
-    return dataclasses.replace(cfg.scenario, gain=gain, kp=tuple(n["kp"]), ki=tuple(n["ki"]))
+    loop = {k: n[k] for k in cfg.also_tune}
+    return dataclasses.replace(cfg.scenario, gain=gain, kp=tuple(n["kp"]), ki=tuple(n["ki"]), **loop)
+
+
+#: How far inside a bound (in log units: 0.1 %) the searched box stops.
+_BOX_INSET = 1e-3
+
+
+def _log_box(cfg: TuneConfig) -> list[tuple[float, float, float, float | None, float | None]]:
+    """Per quantity: (log initial, log lower, log upper) of the search box (the
+    initial value times ``grid.span^[-1, 1]``, cut to the bounds), and the bounds."""
+    h = math.log(cfg.grid.span)
+    rows = []
+    for (_, v), (a, b) in zip(quantities(cfg), _bounds(cfg), strict=True):
+        y = math.log(v)
+        lo = y - h if a is None else max(y - h, a + _BOX_INSET)
+        hi = y + h if b is None else min(y + h, b - _BOX_INSET)
+        rows.append((y, lo, hi, a, b))
+    return rows
 
 
 def search_box(cfg: TuneConfig) -> tuple[np.ndarray, np.ndarray]:
     """The box (lower, upper) (P,) of ``theta`` that the grid, the random search
-    and CMA-ES search: the initial ``theta`` plus or minus ``log grid.span``."""
-    th0 = initial_params(cfg)
-    h = math.log(cfg.grid.span)
-    return th0 - h, th0 + h
+    and CMA-ES search: each quantity within a factor ``grid.span`` of its initial
+    value and inside its bounds (by 0.1 %), as ``theta`` coordinates."""
+    rows = _log_box(cfg)
+    lo = np.asarray([_from_log(r[1], r[3], r[4]) for r in rows])
+    hi = np.asarray([_from_log(r[2], r[3], r[4]) for r in rows])
+    return lo, hi
 
 
 def grid_points(cfg: TuneConfig) -> np.ndarray:
     """The grid search's ``theta`` (G, P): ``points`` log-spaced values per
-    parameter within a factor ``span`` of the initial gains (last one fastest)."""
-    th0 = initial_params(cfg)
-    axis = np.linspace(-math.log(cfg.grid.span), math.log(cfg.grid.span), cfg.grid.points)
-    mesh = np.meshgrid(*[t + axis for t in th0], indexing="ij")
+    quantity over its search box (:func:`search_box`; the initial gains are the
+    centre when ``points`` is odd and no bound cuts the box), last one fastest."""
+    axes = []
+    for _, lo, hi, a, b in _log_box(cfg):
+        axes.append([_from_log(float(y), a, b) for y in np.linspace(lo, hi, cfg.grid.points)])
+    mesh = np.meshgrid(*axes, indexing="ij")
     return np.stack([m.reshape(-1) for m in mesh], axis=1)
 
 
@@ -423,24 +597,74 @@ def _image_excess(camera, uv: Array, margin: float) -> Array:
     return jnp.sum((d / margin) ** 2, axis=-1)
 
 
-def episode_loss(cfg: TuneConfig, sc: Scenario, theta: Array, episode, key: Array) -> LossTerms:
-    """The loss of one episode (:class:`LossTerms`) under the gains of ``theta``.
+class EpisodeResult(NamedTuple):
+    """What a user-supplied loss sees of one episode (:func:`episode_loss`).
+
+    ``history`` is the rollout's per-frame record (F frames leading; the names of
+    :data:`jaxservo.vision_law.FRAME_FIELDS`: ``uv``, ``uv_exact`` (F, n, 2) [px],
+    ``v_c`` (F, 6) [m/s, rad/s], ``pixel_error``, ``true_pixel_error`` (F,) [px],
+    ``z_est``, ``z_true`` (F, n) [m], ``visible`` (F,), and on the arm
+    ``torque_excess``, ``tau_peak``, ...); ``frame_dt`` its frame period [s];
+    ``uv_star`` (n, 2) the desired image [px]; ``terms`` the built-in loss and
+    its terms (:class:`LossTerms`, the weights of :class:`LossConfig`);
+    ``gains`` the loop values of ``theta`` (:class:`Gains`)."""
+
+    history: Any
+    frame_dt: float
+    uv_star: Array
+    terms: LossTerms
+    gains: Gains
+
+
+#: A user-supplied episode loss: ``loss_fn(result) -> ()`` (finite where the
+#: episode counts; differentiable in ``result``'s arrays). It replaces
+#: :attr:`LossTerms.loss`; the built-in terms are still computed and written.
+LossFn = Callable[[EpisodeResult], Array]
+
+
+def tuned_loop(cfg: TuneConfig, sc: Scenario, g: Gains, episode, *, remat: bool):
+    """The episode and the loop settings with the values of ``g``: the gains
+    in the episode, the ``also_tune`` values in the episode (``mu``) or the
+    settings (twist saturation, the arm's Jacobian damping). Returns
+    ``(episode, settings)`` for :func:`jaxservo.study.backend_rollout`."""
+    s = cfg.scenario
+    arm = cfg.backend == "arm"
+    ep = episode._replace(gain=g.vision, pi=g.pi) if arm else episode._replace(gain=g.vision)
+    if "continuity_rate" in g.loop:
+        ep = ep._replace(mu=g.loop["continuity_rate"])
+    settings = (s.settings() if arm else camera_settings(s))._replace(remat=remat)
+    vision = settings.vision
+    if "v_max" in g.loop:
+        vision = vision._replace(v_max=g.loop["v_max"])
+    if "w_max_deg" in g.loop:
+        vision = vision._replace(w_max=g.loop["w_max_deg"] * (math.pi / 180.0))
+    settings = settings._replace(vision=vision)
+    if "damping_max" in g.loop:
+        settings = settings._replace(damping_max=g.loop["damping_max"])
+    return ep, settings
+
+
+def episode_loss(
+    cfg: TuneConfig, sc: Scenario, theta: Array, episode, key: Array, loss_fn: LossFn | None = None
+) -> LossTerms:
+    """The loss of one episode (:class:`LossTerms`) under the loop values of ``theta``.
 
     ``loss = feature + velocity_weight velocity + image_weight image + torque_weight
-    torque`` (:class:`LossConfig`); integrals are sums over the camera frames
-    times the frame period, the torque one over physics steps. The feature and
-    image terms use the exact image of the true camera pose at each frame (no
-    rounding, no noise): the loss measures where the camera is, not the
-    quantization and noise floor of what it measures. The controller still acts
-    on the measured image (rounded, noisy), so the gradient flows through the
-    measurement (rounding by its straight-through gradient).
+    torque`` (:class:`LossConfig`), or ``loss_fn(EpisodeResult)`` when given;
+    integrals are sums over the camera frames times the frame period, the torque
+    one over physics steps. The feature and image terms use the exact image of
+    the true camera pose at each frame (no rounding, no noise): the loss measures
+    where the camera is, not the quantization and noise floor of what it
+    measures. The controller still acts on the measured image (rounded, noisy),
+    so the gradient flows through the measurement (rounding by its
+    straight-through gradient).
     """
     g = gains(cfg, theta)
     s, lc = cfg.scenario, cfg.loss
     cam = sc.arm.camera
     arm = cfg.backend == "arm"
-    ep = episode._replace(gain=g.vision, pi=g.pi) if arm else episode._replace(gain=g.vision)
-    r, dt = backend_rollout(cfg.backend, sc, s, ep, key, remat=cfg.gradient == "reverse")
+    ep, settings = tuned_loop(cfg, sc, g, episode, remat=cfg.gradient == "reverse")
+    r, dt = backend_rollout(cfg.backend, sc, s, ep, key, settings=settings)
     h = r.history
     uv, v, true_err = h.uv_exact, h.v_c, h.true_pixel_error
     torque = jnp.sum(h.torque_excess) if arm else jnp.zeros((), uv.dtype)
@@ -454,22 +678,30 @@ def episode_loss(cfg: TuneConfig, sc: Scenario, theta: Array, episode, key: Arra
     )
     image = dt * jnp.sum(_image_excess(cam, uv, lc.image_margin_px))
     loss = feature + lc.velocity_weight * velocity + lc.image_weight * image + lc.torque_weight * torque
-    settled, t_settle = settling(true_err, s.settle_px, dt)
-    return LossTerms(
+    st = settling(true_err, s.settle_px, dt, s.settle_dwell_s)
+    terms = LossTerms(
         loss=loss,
         feature=feature,
         velocity=velocity,
         image=image,
         torque=torque,
-        settled=settled,
-        settling_time=t_settle,
+        settled=st.settled,
+        settling_time=st.time,
         final_error_px=true_err[-1],
     )
+    if loss_fn is not None:
+        custom = jnp.asarray(loss_fn(EpisodeResult(h, dt, ep.uv_star, terms, g)), loss.dtype)
+        if custom.shape != ():
+            raise ValueError(f"loss_fn must return a scalar per episode, got shape {custom.shape}")
+        terms = terms._replace(loss=custom)
+    return terms
 
 
-def batch_terms(cfg: TuneConfig, sc: Scenario, theta: Array, batch: Scenarios) -> LossTerms:
+def batch_terms(
+    cfg: TuneConfig, sc: Scenario, theta: Array, batch: Scenarios, loss_fn: LossFn | None = None
+) -> LossTerms:
     """:func:`episode_loss` of every episode of ``batch`` (B leading)."""
-    return jax.vmap(lambda ep, k: episode_loss(cfg, sc, theta, ep, k))(batch.episodes, batch.keys)
+    return jax.vmap(lambda ep, k: episode_loss(cfg, sc, theta, ep, k, loss_fn))(batch.episodes, batch.keys)
 
 
 def masked_mean(losses: Array, grads: Array, ok: Array) -> tuple[Array, Array, Array]:
@@ -494,13 +726,15 @@ class Evaluation(NamedTuple):
     grads: Array  # (B, P) per-episode gradients
 
 
-def loss_and_grad(cfg: TuneConfig, sc: Scenario, theta: Array, batch: Scenarios) -> Evaluation:
+def loss_and_grad(
+    cfg: TuneConfig, sc: Scenario, theta: Array, batch: Scenarios, loss_fn: LossFn | None = None
+) -> Evaluation:
     """The masked mean loss over ``batch`` and its gradient with respect to
     ``theta``, by ``cfg.gradient`` mode, from per-episode gradients (so an episode
     whose gradient is not finite is left out, not the batch)."""
 
     def one(th, ep, k):
-        t = episode_loss(cfg, sc, th, ep, k)
+        t = episode_loss(cfg, sc, th, ep, k, loss_fn)
         return t.loss, t
 
     if cfg.gradient == "reverse":

@@ -4,9 +4,12 @@ the held-out evaluation and the files (``jaxservo tune``).
 Layout of a tuning folder::
 
     config.yaml        the resolved configuration (a resumed run must match it)
+    loss.txt           the loss minimised: built-in, or the user's loss_fn by name
+                       (a resumed run must pass the same one)
     state.npz          theta and the optimizer state after the last finished step
     history.csv        per step: loss, its terms, gradient norm, episodes masked, seconds,
-                       whether the step compiled, theta and the gains in natural units
+                       whether the step compiled, theta and the gains in natural units,
+                       the held-out loss where evaluated
     grid.csv           the grid search: theta, gains and loss of every grid point
     random_search.csv  the random search's points, as grid.csv
     cma.csv            CMA-ES's candidates, generation by generation
@@ -15,6 +18,8 @@ Layout of a tuning folder::
                        then each method's train loss, held-out loss and cost
     summary.json       the comparison, costs (episodes, wall time without compiles,
                        compile time, forward-episode equivalents), peak memory
+    loss_curve.png, loss_terms.png, gains.png   the loss (training, held-out), each
+                       weighted loss term and each tuned quantity per step
 
 Cost accounting: the run measures the time of a forward call of ``grid.batch``
 points on the training batch (the program the grid, the random search and CMA-ES
@@ -38,8 +43,10 @@ recomputed from the new run's timings.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
+import math
 import resource
 import time
 from collections.abc import Callable
@@ -55,6 +62,7 @@ from jaxservo import io
 from jaxservo.io import atomic_open, atomic_write_text, write_json, write_yaml
 from jaxservo.scenario import build_scenario
 from jaxservo.tune import (
+    LossFn,
     LossTerms,
     TuneConfig,
     batch_terms,
@@ -63,8 +71,10 @@ from jaxservo.tune import (
     loss_and_grad,
     natural,
     param_names,
+    quantities,
     scenarios,
     tuned_scenario,
+    values,
 )
 
 
@@ -93,12 +103,16 @@ class Compiled(NamedTuple):
 
 
 @functools.lru_cache(maxsize=8)
-def compiled(cfg: TuneConfig) -> Compiled:
-    """The jitted gradient and forward-batch functions of ``cfg``, shared by every
-    call with an equal config (so a test, a notebook and the runner compile once)."""
-    grad = jax.jit(lambda sc, th, batch: loss_and_grad(cfg, sc, th, batch))
-    terms = jax.jit(lambda sc, th, batch: batch_terms(cfg, sc, th, batch))
-    grid = jax.jit(jax.vmap(lambda sc, th, batch: batch_terms(cfg, sc, th, batch), in_axes=(None, 0, None)))
+def compiled(cfg: TuneConfig, loss_fn: LossFn | None = None) -> Compiled:
+    """The jitted gradient and forward-batch functions of ``cfg`` (and of the
+    user-supplied ``loss_fn``, :data:`jaxservo.tune.LossFn`), shared by every
+    call with an equal config and the same function (so a test, a notebook and
+    the runner compile once)."""
+    grad = jax.jit(lambda sc, th, batch: loss_and_grad(cfg, sc, th, batch, loss_fn))
+    terms = jax.jit(lambda sc, th, batch: batch_terms(cfg, sc, th, batch, loss_fn))
+    grid = jax.jit(
+        jax.vmap(lambda sc, th, batch: batch_terms(cfg, sc, th, batch, loss_fn), in_axes=(None, 0, None))
+    )
     return Compiled(grad, terms, grid)
 
 
@@ -130,10 +144,10 @@ def _term_row(terms: LossTerms, used: np.ndarray) -> dict:
     return {k: _mean(getattr(terms, k), u) for k in ("feature", "velocity", "image", "torque")}
 
 
-def _forward(cfg: TuneConfig, sc, theta, batch):
+def _forward(fns: Compiled, sc, theta, batch):
     """The per-episode terms (numpy) of one theta on ``batch`` (the compiled
     forward batch) and the episodes used: a start and a finite loss."""
-    fn = compiled(cfg).terms
+    fn = fns.terms
     t = jax.tree.map(np.asarray, fn(sc, jnp.asarray(theta, sc.arm.q_min.dtype), batch))
     return t, np.asarray(batch.ok) & np.isfinite(t.loss)
 
@@ -162,13 +176,16 @@ def _theta_cols(cfg: TuneConfig, theta) -> dict:
 
 def _natural_cols(cfg: TuneConfig, theta) -> dict:
     """The gains of ``theta`` in natural units (history.csv): ``l0``, ``linf``,
-    ``l0_slope`` and, when the PI loop is tuned, ``kp_j``, ``ki_j``."""
+    ``l0_slope``, when the PI loop is tuned ``kp_j``, ``ki_j``, and each
+    ``also_tune`` value (``continuity_rate``, ``v_max``, ...), then each tuned
+    quantity (:func:`jaxservo.tune.quantities`: ``lambda``, ``kp_scale``, ...)."""
     n = natural(cfg, theta)
     cols = dict(n["gain"])
     if cfg.tune_pi != "none":
         cols |= {f"kp_{j + 1}": v for j, v in enumerate(n["kp"])}
         cols |= {f"ki_{j + 1}": v for j, v in enumerate(n["ki"])}
-    return cols
+    cols |= {k: n[k] for k in cfg.also_tune}
+    return cols | {k: float(v) for k, v in values(cfg, jnp.asarray(np.asarray(theta, np.float64))).items()}
 
 
 def host_array(x) -> jax.Array:
@@ -196,7 +213,7 @@ def _timed(fn, *args):
     return r, t2, max(t - t2, 0.0)
 
 
-def measure_forward(cfg: TuneConfig, sc, batch, repeats: int = 3) -> dict:
+def measure_forward(cfg: TuneConfig, sc, batch, repeats: int = 3, fns: Compiled | None = None) -> dict:
     """The measured costs of forward rollouts of the training batch at the
     initial gains, each the median of ``repeats`` calls after its compile:
 
@@ -206,13 +223,14 @@ def measure_forward(cfg: TuneConfig, sc, batch, repeats: int = 3) -> dict:
       the random search and CMA-ES run), ``episode_s = points_s / (grid.batch *
       train_episodes)``: the forward episode every method's cost is counted in.
     """
+    fns = fns or compiled(cfg)
     E, B = cfg.train_episodes, cfg.grid.batch
     th = np.asarray(initial_params(cfg))
     dtype = sc.arm.q_min.dtype
     out = {}
     for key, fn, arg in (
-        ("batch", compiled(cfg).terms, host_array(jnp.asarray(th, dtype))),
-        ("points", compiled(cfg).grid, host_array(jnp.asarray(np.repeat(th[None], B, 0), dtype))),
+        ("batch", fns.terms, host_array(jnp.asarray(th, dtype))),
+        ("points", fns.grid, host_array(jnp.asarray(np.repeat(th[None], B, 0), dtype))),
     ):
         _, t, c = _timed(fn, sc, arg, batch)
         ts = [t] + [_timed(fn, sc, arg, batch)[1] for _ in range(repeats - 1)]
@@ -230,24 +248,50 @@ def measure_forward(cfg: TuneConfig, sc, batch, repeats: int = 3) -> dict:
 _NO_HELDOUT = {"heldout_loss": float("nan"), "heldout_seconds": 0.0, "heldout_compile_s": 0.0}
 
 
-def _heldout_cols(cfg: TuneConfig, sc, theta, heldout) -> dict:
+def _heldout_cols(fns: Compiled, sc, theta, heldout) -> dict:
     """The held-out loss of ``theta`` (forward) and its time without a compile."""
     th = host_array(jnp.asarray(np.asarray(theta), sc.arm.q_min.dtype))
-    t, dt, comp = _timed(compiled(cfg).terms, sc, th, heldout)
+    t, dt, comp = _timed(fns.terms, sc, th, heldout)
     t = jax.tree.map(np.asarray, t)
     used = np.asarray(heldout.ok) & np.isfinite(t.loss)
     return {"heldout_loss": _mean(t.loss, used), "heldout_seconds": dt, "heldout_compile_s": comp}
 
 
-def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=None, heldout=None) -> dict:
+def _stale_evaluations(rows: list[dict]) -> int:
+    """Held-out evaluations in ``rows`` since the last that improved on all before it."""
+    best, stale = math.inf, 0
+    for r in rows:
+        h = r.get("heldout_loss", math.nan)
+        if not np.isfinite(h):
+            continue
+        if h < best:
+            best, stale = h, 0
+        else:
+            stale += 1
+    return stale
+
+
+def train(
+    cfg: TuneConfig,
+    sc,
+    batch,
+    out: Path,
+    progress: bool = True,
+    on_step=None,
+    heldout=None,
+    fns: Compiled | None = None,
+) -> dict:
     """The optax loop from ``initial_params`` (or from ``state.npz``): one masked
     gradient of the training batch per step, each step saved as it ends (then
     ``on_step(k)`` is called). With ``heldout_every > 0`` and the ``heldout``
     batch, every such step also records the held-out loss (``heldout_loss``,
-    its forward time ``heldout_seconds``). Returns the history rows and the last
-    theta."""
+    its forward time ``heldout_seconds``); with ``early_stop > 0`` the loop ends
+    after that many held-out evaluations in a row without a new lowest one (a
+    resumed run that had stopped stays stopped). Returns the history rows, the
+    last theta and ``stopped_early``."""
 
-    grad_fn = compiled(cfg).grad
+    fns = fns or compiled(cfg)
+    grad_fn = fns.grad
     dtype = sc.arm.q_min.dtype
     opt = make_optimizer(cfg)
     theta = jnp.asarray(initial_params(cfg), dtype)
@@ -270,8 +314,10 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
         io.announce(f"compiling the {cfg.gradient}-mode gradient of the rollout; the first step waits for it")
     import optax
 
+    stop = cfg.early_stop
+    stopped = stop > 0 and _stale_evaluations(rows) >= stop
     with bar:
-        for k in range(start, steps):
+        for k in range(start, steps if not stopped else start):
             n_cached = grad_fn._cache_size()
             t0 = time.perf_counter()
             ev = jax.block_until_ready(grad_fn(sc, host_array(theta), batch))
@@ -292,7 +338,7 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
             }
             every = cfg.heldout_every
             if every > 0 and heldout is not None:
-                row |= _heldout_cols(cfg, sc, theta, heldout) if k % every == 0 else _NO_HELDOUT
+                row |= _heldout_cols(fns, sc, theta, heldout) if k % every == 0 else _NO_HELDOUT
             rows.append(row)
             updates, state = opt.update(ev.grad, state, theta)
             theta = optax.apply_updates(theta, updates)
@@ -305,10 +351,15 @@ def train(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, on_step=
             bar.update(1)
             if on_step is not None:
                 on_step(k)
-    return {"rows": rows, "theta_last": np.asarray(theta)}
+            if stop > 0 and _stale_evaluations(rows) >= stop:
+                stopped = True
+                break
+    return {"rows": rows, "theta_last": np.asarray(theta), "stopped_early": stopped}
 
 
-def forward_points(cfg: TuneConfig, sc, batch, thetas: np.ndarray, B: int, first: int = 0) -> list[dict]:
+def forward_points(
+    cfg: TuneConfig, sc, batch, thetas: np.ndarray, B: int, first: int = 0, fns: Compiled | None = None
+) -> list[dict]:
     """The training loss of each point of ``thetas`` (n <= B, P), forward only, as
     one compiled call of ``B`` points (padded with the last). Rows as grid.csv:
     ``seconds`` is the call's time without a compile over the ``n`` points (the
@@ -316,7 +367,8 @@ def forward_points(cfg: TuneConfig, sc, batch, thetas: np.ndarray, B: int, first
     first row)."""
     th = np.asarray(thetas, np.float64)
     pad = np.concatenate([th, np.repeat(th[-1:], B - len(th), axis=0)])  # one compiled shape
-    res, dt, comp = _timed(compiled(cfg).grid, sc, host_array(jnp.asarray(pad, sc.arm.q_min.dtype)), batch)
+    fns = fns or compiled(cfg)
+    res, dt, comp = _timed(fns.grid, sc, host_array(jnp.asarray(pad, sc.arm.q_min.dtype)), batch)
     terms = jax.tree.map(np.asarray, res)
     ok = np.asarray(batch.ok)
     rows = []
@@ -333,12 +385,13 @@ def forward_points(cfg: TuneConfig, sc, batch, thetas: np.ndarray, B: int, first
                 "seconds": dt / len(th),
                 "compile_s": comp if i == 0 else 0.0,
                 **_theta_cols(cfg, th[i]),
+                **_natural_cols(cfg, th[i]),
             }
         )
     return rows
 
 
-def _point_search(cfg, sc, batch, out: Path, thetas, B: int, name: str, label: str, progress: bool):
+def _point_search(cfg, sc, batch, out: Path, thetas, B: int, name: str, label: str, progress: bool, fns):
     """``thetas`` by :func:`forward_points`, ``B`` per call, each batch appended to
     ``out/name`` as it finishes (a resumed run goes on after the rows there)."""
     rows = _read_csv(out / name)[: len(thetas)]
@@ -346,35 +399,47 @@ def _point_search(cfg, sc, batch, out: Path, thetas, B: int, name: str, label: s
         io.announce(f"{label}: {len(thetas)} points, {B} per compiled forward call")
     with io.progress_bar(len(thetas), label, unit="pt", initial=len(rows), enabled=progress) as bar:
         for g in range(len(rows), len(thetas), B):
-            new = forward_points(cfg, sc, batch, thetas[g : g + B], B, first=g)
+            new = forward_points(cfg, sc, batch, thetas[g : g + B], B, first=g, fns=fns)
             rows += new
             _write_csv(out / name, rows)
             bar.update(len(new))
     return rows
 
 
-def grid_search(cfg: TuneConfig, sc, batch, out: Path, progress: bool = True) -> list[dict]:
+def grid_search(
+    cfg: TuneConfig, sc, batch, out: Path, progress: bool = True, fns: Compiled | None = None
+) -> list[dict]:
     """The training loss at every grid point (forward only), ``grid.batch`` points
     per compiled call, each batch appended to ``grid.csv`` as it finishes."""
     if cfg.grid.points == 0:
         return []
     return _point_search(
-        cfg, sc, batch, out, grid_points(cfg), cfg.grid.batch, "grid.csv", "grid search", progress
+        cfg, sc, batch, out, grid_points(cfg), cfg.grid.batch, "grid.csv", "grid search", progress, fns
     )
 
 
-def random_search(cfg: TuneConfig, sc, batch, out: Path, n: int, progress: bool = True) -> list[dict]:
+def random_search(
+    cfg: TuneConfig, sc, batch, out: Path, n: int, progress: bool = True, fns: Compiled | None = None
+) -> list[dict]:
     """``n`` uniform points of the search box (:func:`jaxservo.tune_baselines.random_points`)
     on the training batch, ``grid.batch`` per call, into ``random_search.csv``."""
     from jaxservo.tune_baselines import random_points
 
     thetas = random_points(cfg, n)
     return _point_search(
-        cfg, sc, batch, out, thetas, cfg.grid.batch, "random_search.csv", "random search", progress
+        cfg, sc, batch, out, thetas, cfg.grid.batch, "random_search.csv", "random search", progress, fns
     )
 
 
-def cma_search(cfg: TuneConfig, sc, batch, out: Path, budget_episodes: float, progress: bool = True) -> dict:
+def cma_search(
+    cfg: TuneConfig,
+    sc,
+    batch,
+    out: Path,
+    budget_episodes: float,
+    progress: bool = True,
+    fns: Compiled | None = None,
+) -> dict:
     """CMA-ES (:func:`jaxservo.tune_baselines.run_cma`) on the training batch, one
     compiled forward call per generation, written to ``cma.csv`` at its end."""
     from jaxservo.tune_baselines import cma_popsize, run_cma
@@ -385,7 +450,7 @@ def cma_search(cfg: TuneConfig, sc, batch, out: Path, budget_episodes: float, pr
         io.announce(f"CMA-ES: population {lam}, one compiled forward call per generation")
 
     def evaluate(X):
-        new = forward_points(cfg, sc, batch, X, lam, first=len(rows))
+        new = forward_points(cfg, sc, batch, X, lam, first=len(rows), fns=fns)
         rows.extend(new)
         return np.asarray([r["loss"] for r in new])
 
@@ -396,13 +461,16 @@ def cma_search(cfg: TuneConfig, sc, batch, out: Path, budget_episodes: float, pr
     return {**res, "rows": rows}
 
 
-def evaluate(cfg: TuneConfig, sc, batch, thetas: dict, progress: bool = False) -> list[dict]:
+def evaluate(
+    cfg: TuneConfig, sc, batch, thetas: dict, progress: bool = False, fns: Compiled | None = None
+) -> list[dict]:
     """Each named theta on ``batch`` (forward): mean loss and terms, convergence
     rate, median settling time and final error over the episodes with a start."""
+    fns = fns or compiled(cfg)
     rows = []
     bar = io.progress_bar(len(thetas), "held-out evaluation", unit="gains", enabled=progress)
     for name, th in thetas.items():
-        t, used = _forward(cfg, sc, th, batch)
+        t, used = _forward(fns, sc, th, batch)
         ts = t.settling_time[used]
         rows.append(
             {
@@ -413,7 +481,11 @@ def evaluate(cfg: TuneConfig, sc, batch, thetas: dict, progress: bool = False) -
                 "converged": _mean(t.settled, used),
                 "median_settling_time_s": float(np.median(ts)) if np.isfinite(ts).any() else float("inf"),
                 "median_final_error_px": float(np.median(t.final_error_px[used])),
-                **{k: v for k, v in natural(cfg, th).items() if k == "gain" or cfg.tune_pi != "none"},
+                **{
+                    k: v
+                    for k, v in natural(cfg, th).items()
+                    if k not in ("kp", "ki") or cfg.tune_pi != "none"
+                },
             }
         )
         bar.update(1)
@@ -473,30 +545,60 @@ def _best(rows: list[dict], names) -> tuple[dict, np.ndarray] | None:
     return r, np.asarray([r[n] for n in names], np.float64)
 
 
-def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=None) -> dict:
+def loss_name(loss_fn: LossFn | None) -> str:
+    """How ``summary.json`` and ``loss.txt`` name the loss a run minimised."""
+    if loss_fn is None:
+        return "built-in: TuneConfig.loss weights (jaxservo.tune.episode_loss)"
+    name = getattr(loss_fn, "__qualname__", None) or type(loss_fn).__qualname__
+    return f"custom: {getattr(loss_fn, '__module__', None) or '?'}.{name}"
+
+
+def _check_loss(out: Path, loss_fn: LossFn | None, *, claim: bool) -> None:
+    """A folder holds the runs of one loss: ``loss.txt`` names it (written on claim)."""
+    path, name = out / "loss.txt", loss_name(loss_fn)
+    if path.exists() and path.read_text().strip() != name:
+        raise TuneError(
+            f"{out}: holds a tuning run of another loss ({path}: {path.read_text().strip()!r}, this run:"
+            f" {name!r}); choose another folder"
+        )
+    if claim:
+        atomic_write_text(path, name + "\n")
+
+
+def run_tune(
+    cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=None, loss_fn: LossFn | None = None
+) -> dict:
     """Tune, grid-search, run the random search and CMA-ES at the gradient
     method's measured compute, evaluate every method's best gains on held-out
     scenarios and write everything into ``out`` (see the module docstring).
     Returns the summary (also ``summary.json``). ``on_step(k)`` is called after
-    step ``k`` is saved (tests interrupt there)."""
+    step ``k`` is saved (tests interrupt there).
+
+    ``loss_fn``: a user-supplied episode loss (:data:`jaxservo.tune.LossFn`, a
+    function of :class:`jaxservo.tune.EpisodeResult`) in place of the built-in
+    one, for the gradient, every baseline and the held-out evaluation alike; a
+    resumed run must pass the same one (``loss.txt`` names it)."""
     from jaxservo import plots
 
     out = Path(out)
     names = param_names(cfg)
     E = cfg.train_episodes
     _check_folder(cfg, out, claim=False)
+    _check_loss(out, loss_fn, claim=False)
+    fns = compiled(cfg, loss_fn)
     t0 = time.perf_counter()
     sc, batch, heldout = setup(cfg)
     _check_folder(cfg, out, claim=True)
+    _check_loss(out, loss_fn, claim=True)
     t1 = time.perf_counter()
-    fwd = measure_forward(cfg, sc, batch)
+    fwd = measure_forward(cfg, sc, batch, fns=fns)
     t_meas = time.perf_counter()
-    tr = train(cfg, sc, batch, out, progress, on_step, heldout=heldout)
+    tr = train(cfg, sc, batch, out, progress, on_step, heldout=heldout, fns=fns)
     t2 = time.perf_counter()
     rows = tr["rows"]
     # The last update's theta has not been evaluated yet: evaluate it (forward).
     last_terms, last_s, last_c = _timed(
-        compiled(cfg).terms, sc, host_array(jnp.asarray(tr["theta_last"], sc.arm.q_min.dtype)), batch
+        fns.terms, sc, host_array(jnp.asarray(tr["theta_last"], sc.arm.q_min.dtype)), batch
     )
     last = jax.tree.map(np.asarray, last_terms)
     last_used = np.asarray(batch.ok) & np.isfinite(last.loss)
@@ -504,7 +606,7 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
     losses = [r["loss"] for r in rows] + [_mean(last.loss, last_used)]
     thetas = [np.asarray([r[n] for n in names]) for r in rows] + [tr["theta_last"]]
     on_heldout = cfg.heldout_every > 0
-    held_last = _heldout_cols(cfg, sc, tr["theta_last"], heldout) if on_heldout else _NO_HELDOUT
+    held_last = _heldout_cols(fns, sc, tr["theta_last"], heldout) if on_heldout else _NO_HELDOUT
     if on_heldout:
         held_losses = [r["heldout_loss"] for r in rows] + [held_last["heldout_loss"]]
         best = int(np.nanargmin(held_losses)) if np.isfinite(held_losses).any() else int(np.nanargmin(losses))
@@ -521,7 +623,7 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
     warm = [r["seconds"] for r in rows if not bool(r.get("compiled", False))]
     if not warm:
         th = host_array(jnp.asarray(initial_params(cfg), sc.arm.q_min.dtype))
-        warm = [_timed(compiled(cfg).grad, sc, th, batch)[1]]
+        warm = [_timed(fns.grad, sc, th, batch)[1]]
     grad_batch_s = float(np.median(warm))
     grad_compile = float(sum(max(r["seconds"] - grad_batch_s, 0.0) for r in rows if r.get("compiled")))
     grad_wall = float(sum(r["seconds"] for r in rows)) - grad_compile + last_s + held_wall
@@ -554,7 +656,7 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
     }
 
     t3 = time.perf_counter()
-    grid = grid_search(cfg, sc, batch, out, progress)
+    grid = grid_search(cfg, sc, batch, out, progress, fns)
     compare = {"initial": initial_params(cfg), "tuned": theta_tuned}
     train_loss = {"initial": losses[0], "tuned": losses[best]}
     method_of = {"tuned": "gradient", "grid_best": "grid", "random_best": "random_search", "cma_best": "cma"}
@@ -567,12 +669,12 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
 
     if cfg.baselines.random_search:
         n = budget_points(budget, E)
-        rs = random_search(cfg, sc, batch, out, n, progress)
+        rs = random_search(cfg, sc, batch, out, n, progress, fns)
         cost["methods"]["random_search"] = _point_cost(rs, E, fe)
         found["random_best"] = _best(rs, names)
     cma_warnings: list[str] = []
     if cfg.baselines.cma:
-        res = cma_search(cfg, sc, batch, out, budget, progress)
+        res = cma_search(cfg, sc, batch, out, budget, progress, fns)
         cost["methods"]["cma"] = _point_cost(
             res["rows"], E, fe, popsize=res["popsize"], generations=res["generations"]
         )
@@ -583,7 +685,7 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
         if v is not None:
             compare[k] = v[1]
             train_loss[k] = v[0]["loss"]
-    ev = evaluate(cfg, sc, heldout, compare, progress)
+    ev = evaluate(cfg, sc, heldout, compare, progress, fns)
     t6 = time.perf_counter()
     held = {r["gains"]: r["loss"] for r in ev}
     methods = [
@@ -638,12 +740,16 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
     n_train = int(ok.sum())
     grid_best = found.get("grid_best")
     summary = {
+        "loss": loss_name(loss_fn),
         "params": list(names),
+        "bounds": [cfgmod.to_dict(b) for b in cfg.bounds],
         "theta_initial": initial_params(cfg),
         "theta_tuned": theta_tuned,
         "gains_initial": natural(cfg, initial_params(cfg)),
         "gains_tuned": natural(cfg, theta_tuned),
         "tuned_step": best,
+        "steps_run": len(rows),
+        "stopped_early": bool(tr["stopped_early"]),
         "tuned_selected_on": (
             f"held-out loss (every {cfg.heldout_every} steps and the last theta): the tuned gains'"
             " held-out loss is not an unbiased estimate"
@@ -691,10 +797,17 @@ def run_tune(cfg: TuneConfig, out: str | Path, progress: bool = True, on_step=No
         "peak_rss_GiB": _peak_rss_gb(),
         **io.provenance(),
     }
+    last_row = {
+        "loss": losses[-1],
+        **_term_row(last, last_used),
+        **_natural_cols(cfg, tr["theta_last"]),
+        "heldout_loss": held_last["heldout_loss"],
+    }
+    series = plots.tune_series(rows, last_row, dataclasses.asdict(cfg.loss), dict(quantities(cfg)))
     summary["figures"] = [
         str(p.name)
         for p in plots.tune_figures(
-            losses, summary["train_loss_initial"], summary["grid_best_train_loss"], out
+            series, summary["train_loss_initial"], summary["grid_best_train_loss"], out
         )
     ]
     write_json(out / "summary.json", summary)
@@ -729,6 +842,8 @@ def _format_summary(s: dict) -> str:
                 f" {c['budget_forward_equivalents']:.1f})"
             )
     lines.append(f"tuned gains selected on the {s['tuned_selected_on']}")
+    if s["stopped_early"]:
+        lines.append(f"stopped early after {s['steps_run']} steps: the held-out loss stopped improving")
     lines.append(f"episodes masked (non-finite loss or gradient), worst step: {s['episodes_masked_max']}")
     return "\n".join(lines)
 

@@ -53,7 +53,7 @@ from jaxservo.joint_control import PIGains, pi_init
 from jaxservo.paper import PAPER_DEPTH_RANGES, PAPER_TABLE_VIII_PERCENT
 from jaxservo.render import Renderer
 from jaxservo.sampling import sample_face_pose
-from jaxservo.scenario import RunConfig, build_scenario, run_scenario
+from jaxservo.scenario import RunConfig, build_scenario, late_note, run_scenario
 from jaxservo.scene import board_target_model, board_target_points, marker_target_model
 from jaxservo.sensor import SensorModel, apply_sensor
 from jaxservo.sim_arm import arm_vision_step
@@ -786,7 +786,9 @@ def servo_from_images(
         h["detected"], np.linalg.norm(h["uv"] - uv_star, axis=-1).max(axis=-1), np.inf
     )
     h["true_pixel_error"] = np.linalg.norm(h["uv_exact"] - uv_star, axis=-1).max(axis=-1)
-    settled, t_settle = settling(jnp.asarray(h["pixel_error"]), settings.vision.settle_px, frame_dt)
+    st = settling(
+        jnp.asarray(h["pixel_error"]), settings.vision.settle_px, frame_dt, settings.vision.settle_dwell_s
+    )
     det_err = (h["uv"] - h["uv_exact"])[h["detected"]]
     summary = {
         "frames": frames,
@@ -801,8 +803,9 @@ def servo_from_images(
         "initial_pixel_error_px": float(h["pixel_error"][0]),
         "final_pixel_error_px": float(h["pixel_error"][-1]),
         "final_true_pixel_error_px": float(h["true_pixel_error"][-1]),
-        "settled": bool(settled),
-        "settling_time_s": float(t_settle),
+        "settled": bool(st.settled),
+        "in_band_at_end": bool(st.in_band_at_end),
+        "settling_time_s": float(st.time),
         "detection_error_px": {
             "rms_per_coordinate": float(np.sqrt(np.mean(det_err**2))) if det_err.size else float("nan"),
             "max_vertex": float(np.linalg.norm(det_err, axis=-1).max()) if det_err.size else float("nan"),
@@ -857,7 +860,7 @@ def format_servo(summary: dict) -> str:
         f"desired image taught from a rendered image: {s['desired_image']['detected_minus_projection_max_px']:.3f} px"
         " from the projection used by the MJX run at most",
         f"pixel error {s['initial_pixel_error_px']:.1f} px -> {s['final_pixel_error_px']:.3f} px (true image:"
-        f" {s['final_true_pixel_error_px']:.3f} px); settled: {s['settled']}, in {s['settling_time_s']:.2f} s",
+        f" {s['final_true_pixel_error_px']:.3f} px); settled: {s['settled']}{late_note(s)}, in {s['settling_time_s']:.2f} s",
         "time: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timing_s"].items()),
     ]
     for c in s.get("mjx", {}).values():

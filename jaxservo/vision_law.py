@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxservo._checks import check_shape
 from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
@@ -100,6 +101,8 @@ class VisionSettings(NamedTuple):
       threshold: the twist is zero from the first frame whose squared feature
         error ``sum(e^2)`` (normalized coordinates) is below it (0: never).
       settle_px: settling band [px] on the largest vertex pixel error.
+      settle_dwell_s: settling dwell [s]: settled means the error stayed inside
+        the band for at least this long up to the end (:func:`settling`).
       rcond: relative singular-value threshold of the pseudo-inverse.
       v_max, w_max: twist saturation [m/s], [rad/s] (uniform scaling).
       pinv_method: ``"svd"`` (ViSP's thresholded SVD: computed by a certified
@@ -117,6 +120,7 @@ class VisionSettings(NamedTuple):
     rate: float = 30.0
     threshold: float = 0.0
     settle_px: float = 1.0
+    settle_dwell_s: float = 0.5
     rcond: float = 1e-6
     v_max: float = 0.25
     w_max: float = math.radians(30.0)
@@ -174,13 +178,56 @@ def pixel_error(uv: Array, uv_star: Array) -> Array:
     return jnp.max(jnp.sqrt(jnp.sum(d * d, axis=-1)), axis=-1)
 
 
-def settling(pixel_error: Array, band: float, frame_dt: float) -> tuple[Array, Array]:
-    """``(settled, settling_time [s])``: the error (F,) ends inside ``band`` and the
-    time from which it stays there (``inf`` if it does not end inside)."""
-    idx = jnp.arange(1, pixel_error.shape[0] + 1)
-    last_out = jnp.max(jnp.where(pixel_error > band, idx, 0))
-    settled = pixel_error[-1] <= band
-    return settled, jnp.where(settled, last_out * frame_dt, jnp.inf)
+class Settling(NamedTuple):
+    """Whether and when an error settled inside its band (:func:`settling`)."""
+
+    settled: Array  # () bool: inside the band for at least the dwell time up to the horizon's end
+    time: Array  # () [s] the time from which it stays inside the band (inf if not settled)
+    in_band_at_end: Array  # () bool: inside the band at the last frame (for the dwell or not)
+
+
+def settling(pixel_error: Array, band: float, frame_dt: float, dwell_s: float) -> Settling:
+    """Settling of a per-frame error inside a band, defined by a dwell time so
+    that it does not depend on where the horizon cuts the episode.
+
+    Args:
+      pixel_error: (F,) the error of each frame [px] (frame ``i``, 0-based,
+        starts at ``i * frame_dt``).
+      band: the settling band [px] (inside: ``error <= band``).
+      frame_dt: the frame period [s].
+      dwell_s: the dwell [s]: how long the error must have stayed inside the
+        band at the end of the horizon to count as settled.
+
+    With ``last_out`` the 1-based index of the last frame outside the band (0 if
+    none), the error has stayed inside for the last ``F - last_out`` frames, and
+
+    - ``settled`` iff ``F - last_out >= max(1, ceil(dwell_s / frame_dt - 1e-9))``;
+    - ``time = last_out * frame_dt`` [s] if settled, else ``inf``;
+    - ``in_band_at_end = pixel_error[-1] <= band``.
+
+    All three are ``()``; ``time`` has the error's dtype (float32 or float64),
+    in which ``band`` is compared too.
+    ``in_band_at_end & ~settled``: it entered the band less than the dwell
+    before the end (too late to tell). Pure ``jnp``: jit- and vmap-able (``band``,
+    ``frame_dt`` and ``dwell_s`` may be traced too).
+    """
+    pixel_error = jnp.asarray(pixel_error)
+    check_shape("settling", "pixel_error", pixel_error, (None,))
+    n = pixel_error.shape[0]
+    band = jnp.asarray(band, pixel_error.dtype)  # compared in the error's dtype
+    last_out = jnp.max(jnp.where(pixel_error > band, jnp.arange(1, n + 1), 0))
+    settled = (n - last_out) >= _dwell_frames(dwell_s, frame_dt)
+    time = jnp.where(settled, last_out * jnp.asarray(frame_dt, pixel_error.dtype), jnp.inf)
+    return Settling(settled=settled, time=time, in_band_at_end=pixel_error[-1] <= band)
+
+
+def _dwell_frames(dwell_s, frame_dt):
+    """``max(1, ceil(dwell_s / frame_dt - 1e-9))`` frames: in Python floats
+    (float64, whatever the error's dtype) when both are static numbers, else
+    in the promoted dtype of the traced values."""
+    if isinstance(dwell_s, (int, float, np.number)) and isinstance(frame_dt, (int, float, np.number)):
+        return max(1, math.ceil(float(dwell_s) / float(frame_dt) - 1e-9))
+    return jnp.maximum(1, jnp.ceil(jnp.asarray(dwell_s) / jnp.asarray(frame_dt) - 1e-9))
 
 
 class VisionState(NamedTuple):

@@ -71,3 +71,30 @@ def with_fixed_poses(sc, batch):
     t = sc.t_w_c_star[None, :] + off @ sc.R_w_c_star.T
     eps = batch.episodes._replace(R_w_c=R, t_w_c=t)
     return batch._replace(episodes=eps, ok=jnp.ones_like(batch.ok))
+
+
+#: CAMERA with the loop values tuned too (the continuity rate, both saturation
+#: limits: each binds in some frames, so each has a gradient), the gain bounded,
+#: a short run with the held-out loss every step and early stopping; run with a
+#: custom loss. True depths in the current interaction matrix: no depth solver,
+#: whose reverse mode would make the compile several times longer.
+LOOP = {
+    **CAMERA,
+    "name": "test-camera-loop",
+    "scenario": {
+        **CAMERA["scenario"],
+        "interaction": "current",
+        "depth_source": "true",
+        "v_max": 0.04,
+        "w_max_deg": 15.0,
+        "continuity_rate": 2.0,
+        "gain": {"l0": 1.0, "linf": 1.0, "l0_slope": 0.0},
+    },
+    "gain_form": "constant",
+    "also_tune": ["continuity_rate", "v_max", "w_max_deg"],
+    "bounds": [{"param": "lambda", "low": 0.5, "high": 4.0}, {"param": "v_max", "high": 0.08}],
+    "optimizer": {"steps": 6, "learning_rate": 0.3},
+    "heldout_every": 1,
+    "early_stop": 2,
+    "grid": {"points": 0, "span": 2.0, "batch": 9},
+}

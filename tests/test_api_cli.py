@@ -95,6 +95,7 @@ CONFIG_CLASSES = {
     "sensitivity": StudyConfig,
     "sensitivity_sobol": StudyConfig,
     "tune": TuneConfig,
+    "tune_per_joint": TuneConfig,
     "vision_depth": VisionDepthConfig,
     "vision_depth_real": VisionDepthConfig,
     "vision_servo": VisionServoConfig,

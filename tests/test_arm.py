@@ -195,10 +195,12 @@ def test_pi_law_and_anti_windup(xp):
 
 def test_settling_time():
     err = jnp.asarray([5.0, 3.0, 0.5, 2.0, 0.9, 0.2, 0.1])
-    settled, t = settling(err, 1.0, 0.1)
-    assert bool(settled) and float(t) == pytest.approx(0.4)
-    settled, t = settling(err.at[-1].set(3.0), 1.0, 0.1)
-    assert not bool(settled) and float(t) == np.inf
+    st = settling(err, 1.0, 0.1, 0.3)  # in the band for the last 3 frames (0.3 s)
+    assert bool(st.settled) and bool(st.in_band_at_end) and float(st.time) == pytest.approx(0.4)
+    st = settling(err, 1.0, 0.1, 0.4)  # not for 0.4 s: in the band at the end, too late to tell
+    assert not bool(st.settled) and bool(st.in_band_at_end) and float(st.time) == np.inf
+    st = settling(err.at[-1].set(3.0), 1.0, 0.1, 0.0)
+    assert not bool(st.settled) and not bool(st.in_band_at_end) and float(st.time) == np.inf
 
 
 @pytest.fixture(scope="module")

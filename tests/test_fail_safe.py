@@ -53,6 +53,7 @@ def _command(name: str) -> list[str]:
         "sensitivity": ["study"],
         "sensitivity_sobol": ["study"],
         "tune": ["tune"],
+        "tune_per_joint": ["tune"],
     }.get(stem, ["depth-tables"] if stem.startswith("depth_tables") else ["run"])
 
 

@@ -1,8 +1,10 @@
 """Global sensitivity analysis: the estimators (jaxservo.gsa, through the study's
 own design and analysis functions) against the Ishigami function's analytic
-indices, the design's configuration errors, and Sobol' studies run end to end:
-the camera backend through ``jaxservo study``, killed and resumed to the same
-indices, and a tiny arm run."""
+indices and, for Morris, functions with exact elementary effects (linear, a
+product) and the calibration of its intervals over design seeds; the design's
+configuration errors; and studies run end to end: a Sobol' study on the camera
+backend through ``jaxservo study``, killed and resumed to the same indices, a
+Morris study on the camera through ``js.run_study``, and a tiny arm run."""
 
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ from jaxservo.cli import main
 from jaxservo.study import DesignConfig, DesignFactors, StudyConfig, design_rows
 from jaxservo.study_runner import chunk_path, design_indices, n_chunks, run_study
 from tests import _jobs
+from tests.test_study_figures import _check_design_report
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -120,6 +123,147 @@ def test_morris_mu_star_ranks_ishigami_factors():
     assert mu[0] - half[0] > mu[2] + half[2] and mu[2] - half[2] > mu[1] + half[1], (mu, half)
     np.testing.assert_allclose(mu, exact, rtol=0.15)
     assert np.all(np.array(r["sigma_conf"]) > 0) and np.all(np.array(r["sigma"]) > 0)
+
+
+# --------------------------------------------------------------------------- Morris, exact
+
+#: Four factors of unequal ranges (2, 0.4, 3, 1) for the Morris checks below.
+MORRIS_FACTORS = DesignFactors(
+    noise_px=(0.0, 2.0), focal_error=(-0.1, 0.3), gain=(1.0, 4.0), latency_prob=(0.0, 1.0)
+)
+MORRIS_RANGE = np.array([2.0, 0.4, 3.0, 1.0])
+#: Round-off bound, relative to the largest elementary effect: the elementary
+#: effects of a linear function are exact but for the differencing of the outputs
+#: (measured: about 1e-16).
+ROUND_OFF = 1e-12
+#: z of a 95 % interval (the designs' default conf_level).
+Z95 = 1.959963984540054
+
+
+def _morris_study(samples: int, *, levels: int = 4, seed: int = 0, bootstrap: int = 200) -> StudyConfig:
+    d = DesignConfig(
+        method="morris", samples=samples, factors=MORRIS_FACTORS, levels=levels, seed=seed,
+        bootstrap=bootstrap, outputs=("final_pixel_error_px",),
+    )  # fmt: skip
+    cfg = StudyConfig(name="morris", design=d)
+    cfg.check()
+    return cfg
+
+
+def _indices_of(cfg: StudyConfig, f) -> dict:
+    """The study's indices (study_runner.design_indices, the runner's own call)
+    of a table whose output is ``f`` of the design rows (in the factors' units)."""
+    X, _ = design_rows(cfg.design)
+    df = pd.DataFrame({"episode": np.arange(len(X)), "final_pixel_error_px": f(X)})
+    return design_indices(cfg, df)["final_pixel_error_px"]
+
+
+def _grid(lo: float, hi: float, levels: int) -> np.ndarray:
+    return lo + (hi - lo) * np.arange(levels) / (levels - 1)
+
+
+@pytest.mark.parametrize("levels", [4, 6])
+def test_morris_of_a_linear_function_is_exact(levels):
+    """y = 0.7 + sum a_i x_i, one factor absent (a = 0) and one decreasing: each
+    elementary effect is a_i times the factor's range (SALib's unit: output per
+    factor range), so mu = a_i range_i, mu* = |a_i| range_i, sigma = 0 and both
+    bootstrap half-widths 0, to round-off (ROUND_OFF of the largest effect), on
+    grids of 4 and 6 levels (steps of 2/3 and 3/5 of the range). The design is
+    one factor at a time: consecutive rows of a trajectory differ in exactly one
+    factor, by that step."""
+    a = np.array([1.5, -4.0, 0.25, 0.0])
+    cfg = _morris_study(20, levels=levels, seed=3, bootstrap=100)
+    X, draws = design_rows(cfg.design)
+    assert X.shape == (20 * 5, 4) and cfg.n_episodes == 100
+    np.testing.assert_array_equal(draws, np.repeat(np.arange(20), 5))
+    step = np.diff(X.reshape(20, 5, 4), axis=1) / MORRIS_RANGE  # (r, D, D) in units of the range
+    moved = np.abs(step) > ROUND_OFF
+    assert (moved.sum(axis=2) == 1).all()  # one factor per step
+    assert (np.sort(np.argmax(moved, axis=2), axis=1) == np.arange(4)).all()  # each factor once
+    np.testing.assert_allclose(np.abs(step[moved]), levels / (2 * (levels - 1)), rtol=1e-12)
+    r = _indices_of(cfg, lambda X: 0.7 + X @ a)
+    exact = a * MORRIS_RANGE
+    tol = ROUND_OFF * np.max(np.abs(exact))
+    assert r["note"] is None and r["n"] == 100 and r["names"] == list(MORRIS_FACTORS.bounds())
+    np.testing.assert_allclose(r["mu"], exact, rtol=0, atol=tol)
+    np.testing.assert_allclose(r["mu_star"], np.abs(exact), rtol=0, atol=tol)
+    for k in ("sigma", "mu_star_conf", "sigma_conf"):
+        assert np.all(np.isfinite(r[k])) and np.all(np.abs(r[k]) <= tol), (k, r[k])
+    assert r["mu_star"][3] == r["sigma"][3] == 0.0  # the absent factor: exactly no effect
+
+
+def _product(X: np.ndarray) -> np.ndarray:
+    """noise_px x gain interact; focal_error is additive; latency_prob absent."""
+    return X[:, 0] * X[:, 2] + 3.0 * X[:, 1]
+
+
+def _product_exact() -> tuple[np.ndarray, np.ndarray]:
+    """The exact mu* and sigma of :func:`_product` on the 4-level grid: the
+    elementary effect of noise_px is its range times gain (and that of gain its
+    range times noise_px, >= 0), the other factor uniform on its levels."""
+    g0, g2 = _grid(0.0, 2.0, 4), _grid(1.0, 4.0, 4)
+    mu = np.array([2.0 * g2.mean(), 3.0 * 0.4, 3.0 * g0.mean(), 0.0])
+    sigma = np.array([2.0 * g2.std(), 0.0, 3.0 * g0.std(), 0.0])
+    return mu, sigma
+
+
+def test_morris_sigma_flags_exactly_the_interacting_factors():
+    """y = noise_px * gain + 3 focal_error, 200 trajectories: sigma (and its
+    interval's lower end) is above 0 for the two interacting factors only; the
+    additive factor has the exact mu* = 3 x 0.4 with sigma 0 and the absent one
+    0, to round-off; the interacting factors' exact mu* and sigma on the grid lie
+    in their 95 % intervals (mu_star_conf, SALib's bootstrap; sigma_conf, ours);
+    and the elementary effects that sigma_conf bootstraps are SALib's (their
+    mean, mean absolute value and standard deviation are its mu, mu*, sigma)."""
+    cfg = _morris_study(200, seed=0)
+    r = _indices_of(cfg, _product)
+    mu_x, sigma_x = _product_exact()
+    tol = ROUND_OFF * np.max(mu_x)
+    assert r["note"] is None
+    mu, half, sigma, s_half = (np.array(r[k]) for k in ("mu_star", "mu_star_conf", "sigma", "sigma_conf"))
+    assert np.all(np.isfinite(np.concatenate([mu, half, sigma, s_half])))
+    inter = np.array([True, False, True, False])
+    assert np.all(sigma[inter] - s_half[inter] > 0), (sigma, s_half)
+    assert np.all(np.abs(sigma[~inter]) <= tol) and np.all(s_half[~inter] <= tol), (sigma, s_half)
+    np.testing.assert_allclose(mu[~inter], mu_x[~inter], rtol=0, atol=tol)
+    assert np.all(np.abs(mu - mu_x)[inter] <= half[inter]), (mu, half, mu_x)
+    assert np.all(np.abs(sigma - sigma_x)[inter] <= s_half[inter]), (sigma, s_half, sigma_x)
+    X, _ = design_rows(cfg.design)
+    ee = gsa._elementary_effects(X, _product(X), MORRIS_FACTORS.bounds(), cfg.design.levels)
+    np.testing.assert_allclose(ee.mean(axis=1), r["mu"], rtol=1e-12, atol=tol)
+    np.testing.assert_allclose(np.abs(ee).mean(axis=1), mu, rtol=1e-12, atol=tol)
+    np.testing.assert_allclose(ee.std(axis=1, ddof=1), sigma, rtol=1e-12, atol=tol)
+
+
+#: Design seeds of the calibration check, trajectories per design.
+CALIBRATION_SEEDS, CALIBRATION_R = 100, 50
+#: How far the mean bootstrap half-width may be from z times the spread of the
+#: estimates over the seeds (measured: 0.87 to 1.01 of it; the spread of 100
+#: estimates is itself known to about 7 %).
+CALIBRATION_RTOL = 0.3
+#: The least fraction of the seeds whose interval contains the exact value
+#: (nominal 0.95; measured 0.90 to 0.95).
+MIN_COVERAGE = 0.85
+
+
+def test_morris_intervals_are_calibrated_over_design_seeds():
+    """Over 100 designs (seeds) of 50 trajectories of y = noise_px * gain +
+    3 focal_error, the mean half-width of mu_star_conf and sigma_conf of each
+    interacting factor is z_95 times the spread of its estimates across the
+    designs, within CALIBRATION_RTOL, and the intervals contain the exact values
+    in at least MIN_COVERAGE of the designs."""
+    mu_x, sigma_x = _product_exact()
+    est, half = [], []
+    for seed in range(CALIBRATION_SEEDS):
+        r = _indices_of(_morris_study(CALIBRATION_R, seed=seed), _product)
+        est.append([r["mu_star"][0], r["mu_star"][2], r["sigma"][0], r["sigma"][2]])
+        half.append([r["mu_star_conf"][0], r["mu_star_conf"][2], r["sigma_conf"][0], r["sigma_conf"][2]])
+    est, half = np.array(est), np.array(half)
+    exact = np.array([mu_x[0], mu_x[2], sigma_x[0], sigma_x[2]])
+    ratio = half.mean(axis=0) / (Z95 * est.std(axis=0, ddof=1))
+    assert np.all(np.abs(ratio - 1) <= CALIBRATION_RTOL), ratio
+    coverage = np.mean(np.abs(est - exact) <= half, axis=0)
+    assert np.all(coverage >= MIN_COVERAGE), coverage
 
 
 def test_blocks_share_the_draws_the_estimators_difference():
@@ -326,6 +470,122 @@ def test_sobol_study_resumes_after_a_kill_to_the_same_indices(workers, tmp_path)
     assert (job.out / "sensitivity_indices.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((job.out / "summary.json").read_text())
     assert summary["design"] == "sobol" and summary["episodes"] == 48 and summary["failed"] == []
+    # report.html: the config, the design, each output's indices as in indices.csv, the figure.
+    text = _check_design_report(job.out, indices)
+    assert f"name: {cfg.name}" in text and "N = 8 base samples" in text
+
+
+#: A small Morris study on the camera: 5 factors, 8 trajectories = 48 episodes of
+#: 3 s in 6 chunks of 8: the shapes, scenario, poses and seed of CAMERA_YAML (the
+#: same episode program: its compile is cached), another design.
+MORRIS_YAML = """
+name: gsa-camera-morris
+backend: camera
+scenario: {duration: 3.0}
+poses: {offset_xy_m: 0.03, offset_z_m: [-0.1, -0.02], tilt_deg: 8.0, roll_deg: [-30.0, 30.0]}
+rounding: [false]
+chunk_size: 8
+seed: 3
+design:
+  method: morris
+  samples: 8
+  levels: 4
+  factors:
+    noise_px: [0.0, 1.0]
+    focal_error: [-0.1, 0.1]
+    hand_eye_mm: [0.0, 10.0]
+    gain: [1.0, 3.0]
+    latency_prob: [0.0, 1.0]
+  seed: 2
+  bootstrap: 50
+"""
+MORRIS_KEYS = ("mu", "mu_star", "mu_star_conf", "sigma", "sigma_conf")
+#: Agreement of the indices with the elementary effects recomputed from the
+#: table (the same numbers, summed in another order).
+RECOMPUTE_RTOL = 1e-9
+
+
+def _table_effects(X: np.ndarray, y: np.ndarray, bounds: dict) -> np.ndarray:
+    """Elementary effects (D, r) from a Morris table, by hand: each step of a
+    trajectory moves one factor; its effect is the output's change over the
+    factor's change, in units of the factor's range (not through the grid's delta)."""
+    D = X.shape[1]
+    lo, hi = np.array(list(bounds.values())).T
+    U = ((X - lo) / (hi - lo)).reshape(-1, D + 1, D)
+    dy = np.diff(y.reshape(-1, D + 1), axis=1)
+    ee = np.full((D, U.shape[0]), np.nan)
+    for t in range(U.shape[0]):
+        for k in range(D):
+            du = U[t, k + 1] - U[t, k]
+            i = int(np.argmax(np.abs(du)))
+            ee[i, t] = dy[t, k] / du[i]
+    return ee
+
+
+def test_morris_study_on_the_camera(tmp_path):
+    """``js.run_study`` of a Morris design writes the table (one row per design
+    row, its sampled values, a trajectory's rows on one draw), indices.json /
+    .csv / .txt and the figure; each output's mu, mu*, sigma and their
+    half-widths are finite (or, for a constant output, NaN with a note), are
+    those of the elementary effects recomputed from the table (RECOMPUTE_RTOL),
+    and the gain moves the peak speed (mu* above its interval's half-width)."""
+    import jaxservo as js
+
+    path = tmp_path / "morris.yaml"
+    path.write_text(MORRIS_YAML)
+    cfg = cfgmod.load(StudyConfig, path)
+    d = cfg.design
+    bounds = d.factors.bounds()
+    names = ["noise_px", "focal_error", "hand_eye_mm", "gain", "latency_prob"]
+    assert list(bounds) == names and cfg.n_episodes == 48 and n_chunks(cfg) == 6
+    out = tmp_path / "out"
+    summary = js.run_study(cfg, out, progress=False)
+    assert summary["design"] == "morris" and summary["episodes"] == 48 and summary["failed"] == []
+    assert summary["figures"] == ["sensitivity_indices.png"]
+    for name in ("config.yaml", "episodes.parquet", "columns.json", "summary.json", "indices.txt"):
+        assert (out / name).is_file(), name
+    assert len(list((out / "chunks").glob("*.parquet"))) == 6
+    assert (out / "sensitivity_indices.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The table: the design's rows in order, a trajectory's rows from one draw.
+    df = pd.read_parquet(out / "episodes.parquet")
+    X, draws = design_rows(d)
+    assert len(df) == 48 and list(df["episode"]) == list(range(48))
+    np.testing.assert_array_equal(df["pose"], np.repeat(np.arange(8), 6))
+    np.testing.assert_array_equal(df["pose"], draws)
+    np.testing.assert_array_equal(df[names].to_numpy(), X)
+    assert (df.groupby("pose")[["offset_x_m", "initial_rotation_deg"]].nunique() == 1).all().all()
+    # The indices, for every output.
+    indices = json.loads((out / "indices.json").read_text())
+    assert indices["method"] == "morris" and indices["samples"] == 8 and indices["episodes"] == 48
+    assert indices["factors"] == {k: list(v) for k, v in bounds.items()}
+    outputs = indices["outputs"]
+    assert list(outputs) == list(d.outputs)
+    for output, r in outputs.items():
+        assert r["names"] == names and r["n"] == 48, output
+        if r["note"] is not None:  # a constant output: NaN (null) indices that say why
+            assert "constant" in r["note"] and all(r[k] == [None] * 5 for k in MORRIS_KEYS), (output, r)
+            continue
+        v = {k: np.array(r[k], np.float64) for k in MORRIS_KEYS}
+        assert all(np.isfinite(x).all() for x in v.values()), (output, r)
+        assert np.all(v["mu_star"] >= np.abs(v["mu"]) - 1e-12 * np.abs(v["mu"]).max()), (output, r)
+        assert all((v[k] >= 0).all() for k in ("mu_star", "sigma", "mu_star_conf", "sigma_conf"))
+        y = df[output].to_numpy(np.float64)
+        if output == "settling_time_s":  # never settled: censored at the horizon
+            y = np.where(np.isinf(y), cfg.scenario.duration, y)
+        ee = _table_effects(X, y, bounds)
+        assert np.isfinite(ee).all()
+        np.testing.assert_allclose(v["mu"], ee.mean(axis=1), rtol=RECOMPUTE_RTOL, atol=1e-12)
+        np.testing.assert_allclose(v["mu_star"], np.abs(ee).mean(axis=1), rtol=RECOMPUTE_RTOL, atol=1e-12)
+        np.testing.assert_allclose(v["sigma"], ee.std(axis=1, ddof=1), rtol=RECOMPUTE_RTOL, atol=1e-12)
+    speed = outputs["peak_speed_m_s"]
+    assert speed["note"] is None
+    g = names.index("gain")
+    assert speed["mu_star"][g] > speed["mu_star_conf"][g] > 0, speed
+    csv = pd.read_csv(out / "indices.csv")
+    assert len(csv) == 5 * len(d.outputs) and {"output", "factor", *MORRIS_KEYS} <= set(csv)
+    assert "mu_star" in (out / "indices.txt").read_text()
+    text = _check_design_report(out, indices)  # report.html: design, indices as in indices.csv, figure
+    assert f"name: {cfg.name}" in text and "r = 8 trajectories on 4 levels" in text
 
 
 def test_tiny_arm_sobol_run(workers):

@@ -1,14 +1,17 @@
 """The study figures and tables answer the question on the data they draw
 (issue 19, part 3): equal success curves stay visible, the depth-error axis
 starts at a stated round-off floor, censored settling times are counted apart,
-tables keep significant figures, and a one-page report is written.
+tables keep significant figures, and a one-page report is written (for a
+design study too: its design and indices per output).
 
 These tests build pandas tables of the episode columns (no JAX program runs)."""
 
 from __future__ import annotations
 
 import base64
+import html
 import itertools
+import json
 import re
 import warnings
 from pathlib import Path
@@ -18,7 +21,7 @@ import pandas as pd
 import pytest
 
 from jaxservo import plots
-from jaxservo.report import REPORT, table_html, write_report
+from jaxservo.report import DESIGN_METHODS, REPORT, design_sections, table_html, write_report
 from jaxservo.stats import condition_summary, format_condition_summary, format_sig
 from jaxservo.study import CONDITION_COLUMNS, EPISODE_DOCS, METRIC_DOCS, StudyConfig
 
@@ -32,7 +35,8 @@ def _episodes(n=12, rules=(("paper", "estimated"), ("desired", "estimated"), ("p
     """An episode table: every rule x rounding x noise in {0, 1, 2} px, ``n``
     poses each; success rates equal for every rule (the curves coincide), the
     noise-free real pixels give 1e-13 depth errors, and some episodes never
-    settle (inf, or a time at the horizon)."""
+    settle (inf, or a time at the horizon); some of those were in the band at
+    the last frame, not for the dwell (``in_band_at_end``: too late to tell)."""
     rng = np.random.default_rng(seed)
     rows = []
     conds = list(itertools.product(rules, (True, False), (0.0, 1.0, 2.0)))
@@ -53,6 +57,7 @@ def _episodes(n=12, rules=(("paper", "estimated"), ("desired", "estimated"), ("p
                     **cond,
                     "start_ok": pose != 0,
                     "converged": conv,
+                    "in_band_at_end": conv or pose % 3 == 0,
                     "settling_time_s": t,
                     "final_pixel_error_px": rng.uniform(0, 2),
                     "left_image": False,
@@ -163,8 +168,10 @@ def test_settling_censored_apart():
         inter, src = s["rule"].split("/")
         h = valid[(valid["interaction"] == inter) & (valid["depth_source"] == src)]
         never = (~h["converged"]) | ~np.isfinite(h["settling_time_s"]) | (h["settling_time_s"] >= HORIZON)
+        late = h["in_band_at_end"] & ~h["converged"]
         assert s["n"] == len(h)
         assert s["censored"] == int(never.sum()) > 0
+        assert s["late"] == int(late.sum()) > 0 and not (late & ~never).any()  # among the censored
         assert s["times"].size + s["censored"] + s["unknown"] == s["n"]
         assert np.all(np.isfinite(s["times"])) and np.all(s["times"] < HORIZON)  # none in a settled bin
         assert s["fraction"][-1] == pytest.approx(s["times"].size / s["n"])
@@ -173,13 +180,37 @@ def test_settling_censored_apart():
     fig = plots.build_study_figures(df, HORIZON)["settling_times.png"]
     km, hist = fig.axes
     total_n, total_k = sum(s["n"] for s in sd), sum(s["censored"] for s in sd)
-    assert f"not settled: {total_k} of {total_n}" in [t.get_text() for t in hist.texts]
+    total_late = int((valid["in_band_at_end"] & ~valid["converged"]).sum())
+    assert sum(s["late"] for s in sd) == total_late > 0
+    texts = [t.get_text() for t in hist.texts]
+    assert f"not settled: {total_k} of {total_n}" in texts
+    assert f"{total_late} entered the band too late to tell" in texts
     labels = [t.get_text() for t in km.get_legend().get_texts()]
-    assert labels == [f"{s['rule']}: not settled {s['censored']} of {s['n']}" for s in sd]
+    assert labels == [
+        f"{s['rule']}: not settled {s['censored']} of {s['n']} ({s['late']} entered the band too late to tell)"
+        for s in sd
+    ]
     # the histogram counts only the settled episodes
     counts = sum(p.get_path().vertices.shape[0] > 0 for p in hist.patches)
     assert counts == len(sd)
     assert hist.get_xlim()[1] <= HORIZON * 1.06
+
+
+@pytest.mark.parametrize("column", ["dropped", "missing values", "never late"])
+def test_settling_late_count_without_the_column(column):
+    """A table from before ``in_band_at_end`` (or with missing values) counts no
+    late episode, and the figure says nothing about them."""
+    df = _episodes()
+    if column == "dropped":
+        df = df.drop(columns="in_band_at_end")
+    elif column == "missing values":
+        df["in_band_at_end"] = np.nan
+    else:
+        df["in_band_at_end"] = df["converged"]
+    sd = plots.settling_data(df, HORIZON)
+    assert [s["late"] for s in sd] == [0] * len(sd)
+    km, hist = plots.build_study_figures(df, HORIZON)["settling_times.png"].axes
+    assert not any("too late" in t.get_text() for t in [*hist.texts, *km.get_legend().get_texts()])
 
 
 def test_settling_without_horizon_counts_inf_only():
@@ -196,7 +227,9 @@ def test_settling_nothing_settled_says_so():
     fig = plots.build_study_figures(df, HORIZON)["settling_times.png"]
     texts = [t.get_text() for ax in fig.axes for t in ax.texts]
     n = int(df["start_ok"].sum())
+    late = int(df["in_band_at_end"][df["start_ok"]].sum())
     assert "no converged episode" in texts and f"not settled: {n} of {n}" in texts
+    assert 0 < late < n and f"{late} entered the band too late to tell" in texts
     assert all(ax.get_legend() is None for ax in fig.axes)
 
 
@@ -324,7 +357,22 @@ def test_study_figures_files_and_report(tmp_path):
     assert text.count("data:image/png;base64,") == len(paths)
 
 
-BOOL_METRICS = ("start_ok", "converged", "left_image", "joint_limit", "singular")
+BOOL_METRICS = ("start_ok", "converged", "in_band_at_end", "left_image", "joint_limit", "singular")
+
+
+def _fake_metrics(n: int, rng) -> dict:
+    """Episode metrics of ``n`` valid starts (every METRIC_DOCS column): flags
+    false, counts 0, other values uniform in [0.3, 1.2]."""
+    metrics = {}
+    for name in METRIC_DOCS:
+        if name in BOOL_METRICS:
+            metrics[name] = np.zeros(n, bool)
+        elif name == "depth_invalid_frames":
+            metrics[name] = np.zeros(n, np.int32)
+        else:
+            metrics[name] = rng.uniform(0.3, 1.2, n)
+    metrics["start_ok"][:] = True
+    return metrics
 
 
 def test_finish_writes_the_report(tmp_path):
@@ -338,16 +386,9 @@ def test_finish_writes_the_report(tmp_path):
     n = cfg.n_episodes
     rng = np.random.default_rng(1)
     conv = np.arange(n) % 4 != 0
-    metrics = {}
-    for name in METRIC_DOCS:
-        if name in BOOL_METRICS:
-            metrics[name] = np.zeros(n, bool)
-        elif name == "depth_invalid_frames":
-            metrics[name] = np.zeros(n, np.int32)
-        else:
-            metrics[name] = rng.uniform(0.3, 1.2, n)
-    metrics["start_ok"][:] = True
+    metrics = _fake_metrics(n, rng)
     metrics["converged"] = conv
+    metrics["in_band_at_end"] = conv | (np.arange(n) % 8 == 0)
     metrics["settling_time_s"] = np.where(conv, rng.uniform(1, 5, n), np.inf)
     metrics["depth_error_first"] = np.full(n, 1.234e-13)
     io.write_yaml(tmp_path / "config.yaml", cfgmod.to_dict(cfg))
@@ -359,3 +400,128 @@ def test_finish_writes_the_report(tmp_path):
     assert f"name: {cfg.name}" in text and "<td>1.23e-13</td>" in text
     for name in plots.STUDY_FIGURES:
         assert f'href="{name}"' in text
+
+
+# ------------------------------------------------------------------ 6: a design study's report
+
+
+def _report_tables(text: str) -> dict[str, list[list[str]]]:
+    """The cells of each table of a report, by the heading (h2 or h3) above it."""
+    tables = {}
+    for m in re.finditer(r"<h[23]>([^<]*)</h[23]>(.*?)(?=<h[23]>|$)", text, re.S):
+        t = re.search(r"<table>(.*?)</table>", m.group(2), re.S)
+        if t:
+            rows = re.findall(r"<tr>(.*?)</tr>", t.group(1), re.S)
+            tables[html.unescape(m.group(1))] = [
+                [html.unescape(c) for c in re.findall(r"<t[hd]>(.*?)</t[hd]>", r)] for r in rows
+            ]
+    return tables
+
+
+def _check_design_report(out: Path, indices: dict) -> str:
+    """``out/report.html`` of a design study against its ``indices.csv``: the
+    method, the factors and their ranges, each output's table (the CSV's columns,
+    its numbers to 3 significant figures) or its note, the figure by a relative
+    path that exists; returns the report's text."""
+    text = (out / REPORT).read_text()
+    assert text.startswith("<!DOCTYPE html>") and text.rstrip().endswith("</html>")
+    assert html.escape(DESIGN_METHODS[indices["method"]]) in text
+    assert str(out.resolve()) not in text and str(out) not in text  # no absolute or cwd paths
+    tables = _report_tables(text)
+    factors = indices["factors"]
+    assert tables["Design"] == [
+        ["factor", "low", "high"],
+        *[[k, format_sig(float(lo)), format_sig(float(hi))] for k, (lo, hi) in factors.items()],
+    ]
+    csv = pd.read_csv(out / "indices.csv")
+    keys = [c for c in csv.columns if c not in ("output", "factor")]
+    assert list(csv["output"].unique()) == list(indices["outputs"])
+    for output, rows in csv.groupby("output", sort=False):
+        note = indices["outputs"][output]["note"]
+        if note is not None:  # a constant output: its note, no table of NaN
+            assert output not in tables and f"{output}: {html.escape(note)}" in text
+            assert rows[keys].isna().all().all()
+            continue
+        assert tables[output] == [
+            ["factor", *keys],
+            *[[r["factor"], *(format_sig(r[k]) for k in keys)] for _, r in rows.iterrows()],
+        ]
+        assert list(rows["factor"]) == list(factors)
+    for name in ("sensitivity_indices.png",):
+        assert f'href="{name}"' in text and (out / name).is_file()
+    b64 = base64.b64encode((out / "sensitivity_indices.png").read_bytes()).decode()
+    assert f"data:image/png;base64,{b64}" in text
+    return text
+
+
+@pytest.mark.parametrize("method", ["sobol", "morris"])
+def test_finish_writes_a_design_report(tmp_path, method):
+    """The runner's finish step of a design study on a fake chunk (no episode
+    program runs): report.html holds the resolved config, the design and each
+    output's indices as in indices.csv (a constant output: its note), and embeds
+    and links the figure by its file name."""
+    from jaxservo import config as cfgmod
+    from jaxservo import io
+    from jaxservo import study_runner as sr
+    from jaxservo.study import DesignConfig, DesignFactors, design_rows
+
+    factors = DesignFactors(noise_px=(0.0, 1.0), gain=(1.0, 3.0))
+    d = DesignConfig(method=method, samples=4, factors=factors, bootstrap=20)
+    cfg = StudyConfig(name=f"fake-{method}", design=d)
+    cfg.check()
+    n = cfg.n_episodes
+    X, _ = design_rows(d)
+    rng = np.random.default_rng(2)
+    metrics = _fake_metrics(n, rng)
+    metrics["converged"][:] = True  # a constant output
+    metrics["in_band_at_end"][:] = True
+    metrics["settling_time_s"] = 1.0 + X[:, 1] + 0.1 * rng.uniform(size=n)
+    metrics["final_true_pixel_error_px"] = 1e-4 * (X[:, 0] + X[:, 0] * X[:, 1])  # small: 3 sig. figures
+    io.write_yaml(tmp_path / "config.yaml", cfgmod.to_dict(cfg))
+    sr._write_parquet(sr.chunk_path(tmp_path, 0), sr._table(cfg, np.arange(n), metrics))
+    summary = sr.finish(cfg, tmp_path)
+    assert summary["failed"] == [] and summary["figures"] == ["sensitivity_indices.png"]
+    indices = json.loads((tmp_path / "indices.json").read_text())
+    assert indices["outputs"]["converged"]["note"] is not None
+    assert all(indices["outputs"][k]["note"] is None for k in d.outputs if k != "converged")
+    text = _check_design_report(tmp_path, indices)
+    assert f"name: {cfg.name}" in text and f"method: {method}" in text  # the resolved config
+    assert f"Design study {cfg.name}" in text
+    rows = f"N (D + 2) = {n}" if method == "sobol" else f"r (D + 1) = {n}"
+    assert f"{d.samples} " in text and rows in text and "D = 2 factors" in text
+    assert "e-0" in text  # the small output's indices keep their figures
+    assert not FALSE_ZERO.search(text[text.index("Sensitivity indices") : text.index("<h2>Figures</h2>")])
+
+
+def test_design_report_of_a_fake_result(tmp_path):
+    """design_sections of an indices.json content (NaN as JSON null for a
+    constant output) in write_report: the design, each table, the note."""
+    (tmp_path / "sensitivity_indices.png").write_bytes(PNG)
+    result = {
+        "method": "sobol", "samples": 8, "episodes": 32, "conf_level": 0.9, "bootstrap": 50,
+        "factors": {"noise_px": [0.0, 1.0], "gain": [1.0, 3.0]},
+        "outputs": {
+            "peak_speed_m_s": {
+                "names": ["noise_px", "gain"], "n": 32, "note": None, "mean": 0.123456, "std": 1.5e-5,
+                "S1": [0.012345, 0.98765], "S1_conf": [1.2345e-5, 0.05], "ST": [0.0, 1.0], "ST_conf": [0.5, 0.25],
+            },
+            "converged": {
+                "names": ["noise_px", "gain"], "n": 32, "note": "a constant output: no variance to share",
+                "mean": 1.0, "std": 0.0, "S1": [None, None], "S1_conf": [None, None], "ST": [None, None],
+                "ST_conf": [None, None],
+            },
+        },
+    }  # fmt: skip
+    text = write_report(
+        tmp_path, None, ["sensitivity_indices.png"], sections=design_sections(result), config_text="name: x\n"
+    ).read_text()
+    tables = _report_tables(text)
+    assert tables["peak_speed_m_s"] == [
+        ["factor", "S1", "S1_conf", "ST", "ST_conf"],
+        ["noise_px", "0.0123", "1.23e-05", "0", "0.5"],
+        ["gain", "0.988", "0.05", "1", "0.25"],
+    ]
+    assert "converged" not in tables and "converged: a constant output: no variance to share" in text
+    assert "mean 0.123, std 1.5e-05" in text and "90 % bootstrap interval (50 resamples)" in text
+    assert "N = 8 base samples" in text and 'href="sensitivity_indices.png"' in text
+    assert text.index("Sensitivity indices") < text.index("<h2>Figures</h2>") < text.index("name: x")

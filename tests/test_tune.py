@@ -12,24 +12,29 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from jaxservo import config
 from jaxservo.cli import main as cli_main
 from jaxservo.config import ConfigError
 from jaxservo.tune import (
+    EpisodeResult,
     TuneConfig,
     gains,
     grid_points,
     initial_params,
     masked_mean,
     param_names,
+    quantities,
     search_box,
     tuned_scenario,
+    values,
 )
 from jaxservo.tune_baselines import budget_points, random_points, run_cma
-from jaxservo.tune_runner import compiled, run_tune, setup
+from jaxservo.tune_runner import Compiled, TuneError, compiled, run_tune, setup, train
 from tests import _jobs
-from tests._tune_configs import CAMERA, with_fixed_poses
+from tests._tune_configs import CAMERA, LOOP, with_fixed_poses
 
 #: Relative agreement the issue asks of the gradient and central differences (float64).
 FD_RTOL = 1e-3
@@ -335,3 +340,231 @@ def test_arm_gradient_matches_finite_differences():
     assert res["x64"] and all(res["used"])
     assert _rel(res["grad"], res["fd"]) < FD_RTOL, (res["grad"], res["fd"])
     assert all(abs(g) > 0 for g in res["grad"])  # every parameter moves the loss
+
+
+# --- loop values, bounds, a user-supplied loss, early stopping ---------------------
+
+
+def _quantity_ratio(cfg, theta) -> dict:
+    q = dict(quantities(cfg))
+    return {k: float(v) / q[k] for k, v in values(cfg, jnp.asarray(theta)).items()}
+
+
+def test_bounds_hold_by_reparameterisation():
+    """A bounded quantity stays inside its bounds for any theta, even far out; the
+    initial theta gives back the initial values; the search box (grid, random
+    search, CMA-ES) lies inside the bounds; jacfwd of the map matches central
+    differences."""
+    cfg = config.from_dict(TuneConfig, LOOP)
+    assert param_names(cfg) == (
+        "bounded_log_lambda",
+        "log_continuity_rate",
+        "bounded_log_v_max",
+        "log_w_max_deg",
+    )
+    th0 = initial_params(cfg)
+    for k, r in _quantity_ratio(cfg, th0).items():
+        assert r == pytest.approx(1.0, rel=1e-12), k
+    rng = np.random.default_rng(0)
+    for th in rng.normal(0.0, 50.0, size=(64, 4)):
+        v = values(cfg, jnp.asarray(th))
+        assert 0.5 <= float(v["lambda"]) <= 4.0 and 0.0 < float(v["v_max"]) <= 0.08
+    lo, hi = search_box(cfg)
+    for corner in (lo, hi):
+        v = values(cfg, jnp.asarray(corner))
+        assert 0.5 < float(v["lambda"]) < 4.0 and float(v["v_max"]) < 0.08
+    assert float(values(cfg, jnp.asarray(hi))["v_max"]) == pytest.approx(0.08 * np.exp(-1e-3), rel=1e-9)
+    import jax
+
+    f = lambda th: jnp.log(jnp.stack(list(values(cfg, th).values())))  # noqa: E731
+    J = np.asarray(jax.jacfwd(f)(jnp.asarray(th0)))
+    h = 1e-6
+    fd = np.stack(
+        [(f(jnp.asarray(th0).at[i].add(h)) - f(jnp.asarray(th0).at[i].add(-h))) / (2 * h) for i in range(4)],
+        1,
+    )
+    np.testing.assert_allclose(J, fd, atol=1e-8)
+    assert np.allclose(np.diag(J)[[1, 3]], 1.0) and np.all(np.diag(J) > 0)
+    sc = tuned_scenario(cfg, th0)
+    for f_ in ("continuity_rate", "v_max", "w_max_deg"):
+        assert getattr(sc, f_) == pytest.approx(getattr(cfg.scenario, f_), rel=1e-12)
+
+
+_VALID_BOUND = {"param": "lambda", "low": 0.5, "high": 4.0}
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    kind=st.sampled_from(["param", "side", "order", "initial", "duplicate", "none", "also", "also_dup"]),
+    x=st.one_of(
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.floats(min_value=-10.0, max_value=10.0),
+    ),
+    name=st.text(min_size=1, max_size=12),
+)
+def test_bad_bounds_and_loop_values_name_their_field(kind, x, name):
+    """Generated bad bounds and also_tune entries: each is a ConfigError naming
+    the entry's field, never a traceback or a silent NaN downstream."""
+    b = dict(_VALID_BOUND)
+    d = {**LOOP, "bounds": [b]}
+    if kind == "param":
+        assume(name not in dict(quantities(config.from_dict(TuneConfig, LOOP))))
+        b["param"], want = name, "bounds[0].param"
+    elif kind == "side":  # not a positive finite number
+        assume(not (np.isfinite(x) and x > 0))
+        b["low"], want = x, "bounds[0].low"
+    elif kind == "order":  # high at or below low
+        assume(np.isfinite(x) and 0 < x <= 0.5)
+        b["high"], want = x, "bounds[0].high"
+    elif kind == "initial":  # the initial value 1.0 outside (low, high)
+        assume(np.isfinite(x) and 1.0 <= x < 3.0)
+        b["low"], want = x, "bounds[0].low"
+    elif kind == "duplicate":
+        d["bounds"], want = [b, dict(b)], "bounds[1].param"
+    elif kind == "none":
+        b["low"], b["high"], want = None, None, "bounds[0].low"
+    elif kind == "also":
+        assume(name not in ("continuity_rate", "v_max", "w_max_deg", "damping_max"))
+        d["also_tune"], want = ["v_max", name], "also_tune[1]"
+    else:
+        d["also_tune"], want = ["v_max", "v_max"], "also_tune[1]"
+    with pytest.raises(ConfigError) as e:
+        config.from_dict(TuneConfig, d)
+    assert e.value.field == want, (kind, str(e.value))
+
+
+def test_loop_value_rules_name_their_field():
+    base = {**LOOP, "bounds": []}
+    no_mu = {**base, "scenario": {**LOOP["scenario"], "continuity_rate": None}}
+    for d, want in (
+        ({**base, "also_tune": ["damping_max"]}, "also_tune[0]"),  # camera: no Jacobian
+        (no_mu, "also_tune[0]"),  # continuity_rate tuned from null
+        ({**base, "heldout_every": 0}, "early_stop"),  # early stopping needs the held-out loss
+    ):
+        with pytest.raises(ConfigError) as e:
+            config.from_dict(TuneConfig, d)
+        assert e.value.field == want, str(e.value)
+    arm = config.from_dict(TuneConfig, {"also_tune": ["damping_max", "v_max"], "grid": {"points": 0}})
+    assert param_names(arm)[-2:] == ("log_damping_max", "log_v_max")
+    assert dict(quantities(arm))["damping_max"] == arm.scenario.damping_max == 0.05
+
+
+def _fake_fns(target_train: float, target_held: float) -> Compiled:
+    """Compiled-shaped functions of a quadratic "rollout": the training loss
+    sum((theta - target_train)^2), the held-out loss sum((theta - target_held)^2)."""
+    import jax
+
+    from jaxservo.tune import Evaluation, LossTerms
+
+    def terms(th, B, target):
+        loss = jnp.sum((th - target) ** 2) * jnp.ones(B)
+        z = jnp.zeros(B)
+        return LossTerms(loss, loss, z, z, z, z > 0, z, z)
+
+    def grad(sc, th, batch):
+        B = batch.ok.shape[0]
+        t = terms(th, B, target_train)
+        g = 2.0 * (th - target_train)
+        return Evaluation(t.loss[0], g, batch.ok, t, jnp.broadcast_to(g, (B, th.shape[0])))
+
+    held = jax.jit(lambda sc, th, batch: terms(th, batch.ok.shape[0], target_held))
+    return Compiled(jax.jit(grad), held, held)
+
+
+def test_early_stopping_stops_on_the_heldout_loss_and_stays_stopped(tmp_path, cam):
+    """With the training optimum beyond the held-out one, the held-out loss falls
+    and then rises: the loop stops after ``early_stop`` evaluations without a new
+    best, and a resumed run stays stopped."""
+    _, sc, batch = cam
+    cfg = config.from_dict(
+        TuneConfig,
+        {
+            **CAMERA,
+            "optimizer": {"name": "sgd", "learning_rate": 0.1, "steps": 40, "schedule": "constant"},
+            "heldout_every": 2,
+            "early_stop": 3,
+        },
+    )
+    th0 = initial_params(cfg)
+    fns = _fake_fns(th0[0] + 3.0, th0[0] + 1.0)
+    r = train(cfg, sc, batch, tmp_path, progress=False, heldout=batch, fns=fns)
+    import pandas as pd
+
+    h = pd.read_csv(tmp_path / "history.csv")
+    held = h["heldout_loss"].to_numpy()
+    evaluated = np.flatnonzero(np.isfinite(held))
+    best = int(evaluated[np.argmin(held[evaluated])])
+    assert r["stopped_early"] and len(h) < 40
+    assert evaluated[-1] == len(h) - 1  # stopped right after an evaluation
+    assert np.sum(evaluated > best) == 3 and np.all(held[evaluated[evaluated > best]] >= held[best])
+    assert np.all(np.diff(held[evaluated[evaluated <= best]]) < 0)  # falling until the best
+    again = train(cfg, sc, batch, tmp_path, progress=False, heldout=batch, fns=fns)
+    assert again["stopped_early"] and len(again["rows"]) == len(h)
+
+
+def _custom_loss(r: EpisodeResult):
+    """A user's loss: the time integral of the mean squared pixel error of the
+    exact image [px^2 s] / 1e3, plus the built-in velocity term."""
+    e2 = jnp.mean(jnp.sum((r.history.uv_exact - r.uv_star[None]) ** 2, axis=-1), axis=-1)
+    return jnp.sum(e2) * r.frame_dt / 1e3 + r.terms.velocity
+
+
+def _other_loss(r: EpisodeResult):
+    return r.terms.feature
+
+
+def test_custom_loss_and_loop_values_through_run_tune(tmp_path):
+    """The continuity rate and both saturation limits tuned with a bounded gain
+    under a user-supplied loss: its gradient matches central differences; run_tune
+    minimises it (history, baselines and held-out evaluation on the same loss),
+    writes the loop values in natural units and the figures' data, and refuses
+    to resume the folder with another loss, changing nothing."""
+    cfg = config.from_dict(TuneConfig, LOOP)
+    sc, batch, _ = setup(cfg)
+    fns = compiled(cfg, _custom_loss)
+    th = jnp.asarray(initial_params(cfg))
+    ev = fns.grad(sc, th, batch)
+    assert bool(ev.used.all())
+    t = ev.terms
+    builtin = t.feature + cfg.loss.velocity_weight * t.velocity + cfg.loss.image_weight * t.image
+    assert not np.allclose(t.loss, builtin)  # the custom loss, not the built-in one
+    f = lambda th: jnp.mean(fns.terms(sc, th, batch).loss)  # noqa: E731
+    h = 1e-5
+    fd = np.asarray([(f(th.at[i].add(h)) - f(th.at[i].add(-h))) / (2 * h) for i in range(th.shape[0])])
+    assert np.all(np.abs(fd) > 0), fd  # every loop value acts on this loss (the twist saturates)
+    assert _rel(ev.grad, fd) < FD_RTOL, (ev.grad, fd)
+
+    out = tmp_path / "loop"
+    s = run_tune(cfg, out, progress=False, loss_fn=_custom_loss)
+    assert s["loss"] == "custom: tests.test_tune._custom_loss"
+    import pandas as pd
+
+    hist = pd.read_csv(out / "history.csv")
+    assert hist["loss"][0] == pytest.approx(float(ev.loss), rel=1e-12)
+    assert len(hist) == s["steps_run"] and s["stopped_early"] == (len(hist) < cfg.optimizer.steps)
+    assert np.all((hist["lambda"] >= 0.5) & (hist["lambda"] <= 4.0) & (hist["v_max"] <= 0.08))
+    np.testing.assert_allclose(hist["continuity_rate"], np.exp(hist["log_continuity_rate"]), rtol=1e-12)
+    tuned = config.from_dict(type(cfg.scenario), yaml.safe_load((out / "tuned.yaml").read_text()))
+    for k in ("continuity_rate", "v_max", "w_max_deg"):
+        assert getattr(tuned, k) == pytest.approx(s["gains_tuned"][k], rel=1e-12)
+    held = {r["gains"]: r for r in s["heldout"]}
+    assert held["tuned"]["loss"] <= held["initial"]["loss"]
+    rs = pd.read_csv(out / "random_search.csv")
+    assert s["baseline_best"]["random_search"]["train_loss"] == pytest.approx(rs["loss"].min(), rel=1e-12)
+    for png in ("loss_curve.png", "loss_terms.png", "gains.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+
+    from jaxservo import plots
+
+    rows = hist.to_dict("records")
+    series = plots.tune_series(rows, rows[-1], dataclasses.asdict(cfg.loss), dict(quantities(cfg)))
+    for k, ratio in series["quantities"].items():
+        assert ratio[0] == pytest.approx(1.0, rel=1e-12), k
+        np.testing.assert_allclose(ratio[:-1], hist[k] / dict(quantities(cfg))[k], rtol=1e-12)
+    np.testing.assert_allclose(series["terms"]["velocity"][:-1], cfg.loss.velocity_weight * hist["velocity"])
+    assert series["heldout"][0].tolist()[:-1] == list(range(len(hist)))
+
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    with pytest.raises(TuneError, match="another loss"):
+        run_tune(cfg, out, progress=False, loss_fn=_other_loss)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before

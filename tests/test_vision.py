@@ -248,8 +248,10 @@ def test_servo_from_images_matches_the_c_loop(scene, tmp_path):
     assert diff[c_err > 5.0].max() < LOOP_TRANSIENT_TOL
     assert diff.max() < LOOP_IMAGE_TOL
     assert np.abs(h["q"] - c.q).max() < 0.02  # 8e-3 rad seen: the same ill-conditioned direction
-    _, t_c = js.vision_law.settling(jnp.asarray(c_err), sc_cfg.settle_px, s["frame_dt_s"])
-    assert abs(float(t_c) - s["settling_time_s"]) < 0.5
+    c_st = js.vision_law.settling(
+        jnp.asarray(c_err), sc_cfg.settle_px, s["frame_dt_s"], sc_cfg.settle_dwell_s
+    )
+    assert bool(c_st.settled) and abs(float(c_st.time) - s["settling_time_s"]) < 0.5
     for name in ("strip.png", "camera.mp4", "summary.json", "history.npz", "images_vs_mjx.png"):
         assert (tmp_path / name).stat().st_size > 0
     assert cv2.imread(str(tmp_path / "strip.png")).shape[1] == 4 * 400
