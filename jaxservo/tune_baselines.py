@@ -19,6 +19,7 @@ one batched forward call of the rollout, and told its losses.
 from __future__ import annotations
 
 import math
+import pickle
 import warnings
 from collections.abc import Callable
 
@@ -53,13 +54,29 @@ def cma_popsize(cfg: TuneConfig) -> int:
     return p if p is not None else 4 + int(3 * math.log(len(initial_params(cfg))))
 
 
+def cma_generations_done(state: bytes) -> int:
+    """Generations told in a pickled CMA-ES search (:func:`run_cma`'s ``state``)."""
+    return len(pickle.loads(state)[1])
+
+
 def run_cma(
-    cfg: TuneConfig, evaluate: Callable[[np.ndarray], np.ndarray], budget_episodes: float, episodes: int
+    cfg: TuneConfig,
+    evaluate: Callable[[np.ndarray], np.ndarray],
+    budget_episodes: float,
+    episodes: int,
+    *,
+    state: bytes | None = None,
+    on_generation: Callable[[bytes, int], None] | None = None,
 ) -> dict:
     """CMA-ES from the initial ``theta`` with step ``baselines.cma_sigma0`` inside
     the search box (cma's bound transform), for as many whole generations as
     ``budget_episodes`` pays at ``popsize * episodes`` forward episodes each (at
     least one). Each generation is one ``evaluate`` call of ``popsize`` points.
+
+    After each generation ``on_generation(state, g)`` gets the pickled search
+    (``state``: the optimizer and every candidate so far) and the generation
+    just told; ``run_cma(..., state=state)`` goes on from it (a stopped run
+    resumes with the same sequence of candidates).
 
     Returns ``thetas`` (N, P) and ``losses`` (N,) of every candidate in order,
     ``generation`` (N,), ``popsize``, ``generations`` and the warnings cma gave
@@ -81,17 +98,23 @@ def run_cma(
         "tolstagnation": 10**9,
         "tolflatfitness": 10**9,
     }
-    thetas, losses, gen = [], [], []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        es = cma.CMAEvolutionStrategy(initial_params(cfg), cfg.baselines.cma_sigma0, opts)
-        for g in range(gens):
+        if state is None:
+            es = cma.CMAEvolutionStrategy(initial_params(cfg), cfg.baselines.cma_sigma0, opts)
+            thetas, losses, gen = [], [], []
+        else:
+            es, thetas, losses, gen = pickle.loads(state)
+        for g in range(len(thetas), gens):
             X = np.asarray(es.ask(), np.float64)
             f = np.asarray(evaluate(X), np.float64)
             thetas.append(X)
             losses.append(f)
             gen += [g] * len(X)
             es.tell(list(X), [float(v) if np.isfinite(v) else _PENALTY for v in f])
+            if on_generation is not None:
+                on_generation(pickle.dumps((es, thetas, losses, gen)), g)
+    thetas, losses, gen = thetas[:gens], losses[:gens], gen[: gens * lam]
     return {
         "thetas": np.concatenate(thetas),
         "losses": np.concatenate(losses),

@@ -13,6 +13,7 @@ Layout of a tuning folder::
     grid.csv           the grid search: theta, gains and loss of every grid point
     random_search.csv  the random search's points, as grid.csv
     cma.csv            CMA-ES's candidates, generation by generation
+    cma_state.pkl      the CMA-ES search after its last finished generation (pickled)
     tuned.yaml         the scenario with the tuned gains (``jaxservo run --config``)
     evaluation.csv / evaluation.txt   every method's best gains on held-out scenarios,
                        then each method's train loss, held-out loss and cost
@@ -35,10 +36,10 @@ and CMA-ES get the gradient method's equivalents as a budget of forward
 episodes (whole points or generations, at least one), on the same training
 episodes. Timings share the machine with whatever else runs there.
 
-Every step and every grid and random-search batch is written as it finishes
-(atomically): a stopped run started again goes on from the last finished step
-and batch; CMA-ES (written at its end) starts over, and the budget is
-recomputed from the new run's timings.
+Every step, every grid and random-search batch and every CMA-ES generation is
+written as it finishes (atomically): a stopped run started again goes on from
+the last finished step, batch and generation. The budget is recomputed from the
+new run's timings (a search already past it keeps what it ran up to it).
 """
 
 from __future__ import annotations
@@ -441,11 +442,16 @@ def cma_search(
     fns: Compiled | None = None,
 ) -> dict:
     """CMA-ES (:func:`jaxservo.tune_baselines.run_cma`) on the training batch, one
-    compiled forward call per generation, written to ``cma.csv`` at its end."""
-    from jaxservo.tune_baselines import cma_popsize, run_cma
+    compiled forward call per generation; each generation's candidates are
+    appended to ``cma.csv`` and the search saved to ``cma_state.pkl`` as it ends,
+    so a stopped run goes on from the last finished generation."""
+    from jaxservo.tune_baselines import cma_generations_done, cma_popsize, run_cma
 
     lam = cma_popsize(cfg)
-    rows: list[dict] = []
+    state_path = out / "cma_state.pkl"
+    state = state_path.read_bytes() if state_path.exists() else None
+    done = cma_generations_done(state) if state is not None else 0
+    rows: list[dict] = _read_csv(out / "cma.csv")[: done * lam]
     if progress:
         io.announce(f"CMA-ES: population {lam}, one compiled forward call per generation")
 
@@ -454,7 +460,15 @@ def cma_search(
         rows.extend(new)
         return np.asarray([r["loss"] for r in new])
 
-    res = run_cma(cfg, evaluate, budget_episodes, cfg.train_episodes)
+    def saved(state_bytes: bytes, g: int) -> None:
+        for r in rows[-lam:]:
+            r["generation"] = g
+        _write_csv(out / "cma.csv", rows)  # the rows first: a state never runs ahead of them
+        with atomic_open(state_path, "wb") as f:
+            f.write(state_bytes)
+
+    res = run_cma(cfg, evaluate, budget_episodes, cfg.train_episodes, state=state, on_generation=saved)
+    rows = rows[: len(res["generation"])]
     for r, g in zip(rows, res["generation"], strict=True):
         r["generation"] = int(g)
     _write_csv(out / "cma.csv", rows)

@@ -31,7 +31,7 @@ from jaxservo.tune import (
     tuned_scenario,
     values,
 )
-from jaxservo.tune_baselines import budget_points, random_points, run_cma
+from jaxservo.tune_baselines import budget_points, cma_generations_done, random_points, run_cma
 from jaxservo.tune_runner import Compiled, TuneError, compiled, run_tune, setup, train
 from tests import _jobs
 from tests._tune_configs import CAMERA, LOOP, with_fixed_poses
@@ -143,8 +143,26 @@ def test_baselines_search_the_box_with_exact_budgets():
     assert res["thetas"].shape == (132, 13) and np.all((res["thetas"] >= lo) & (res["thetas"] <= hi))
     f0 = float(np.sum((initial_params(cfg) - target) ** 2))
     assert res["losses"].min() < f0
-    again = run_cma(cfg, lambda X: np.sum((X - target) ** 2, axis=1), 16 * 11 * 12 + 5, 16)
+    states = []
+    again = run_cma(
+        cfg,
+        lambda X: np.sum((X - target) ** 2, axis=1),
+        16 * 11 * 12 + 5,
+        16,
+        on_generation=lambda state, g: states.append((g, state)),
+    )
     np.testing.assert_array_equal(again["thetas"], res["thetas"])  # seeded
+    assert [g for g, _ in states] == list(range(12))
+    # Stopped after generation 4 and resumed from its saved state: the same candidates.
+    calls.clear()
+    resumed = run_cma(cfg, evaluate, 16 * 11 * 12 + 5, 16, state=states[4][1])
+    assert calls == [11] * 7 and cma_generations_done(states[4][1]) == 5
+    np.testing.assert_array_equal(resumed["thetas"], res["thetas"])
+    np.testing.assert_array_equal(resumed["generation"], np.repeat(np.arange(12), 11))
+    # A smaller budget on resume keeps what it ran up to that budget.
+    short = run_cma(cfg, evaluate, 16 * 11 * 3, 16, state=states[4][1])
+    assert short["generations"] == 3 and short["thetas"].shape == (33, 13)
+    np.testing.assert_array_equal(short["thetas"], res["thetas"][:33])
 
 
 def test_gradient_matches_finite_differences_and_forward_mode(cam):
@@ -468,7 +486,10 @@ def _fake_fns(target_train: float, target_held: float) -> Compiled:
         return Evaluation(t.loss[0], g, batch.ok, t, jnp.broadcast_to(g, (B, th.shape[0])))
 
     held = jax.jit(lambda sc, th, batch: terms(th, batch.ok.shape[0], target_held))
-    return Compiled(jax.jit(grad), held, held)
+    points = jax.jit(
+        jax.vmap(lambda sc, th, batch: terms(th, batch.ok.shape[0], target_train), in_axes=(None, 0, None))
+    )
+    return Compiled(jax.jit(grad), held, points)
 
 
 def test_early_stopping_stops_on_the_heldout_loss_and_stays_stopped(tmp_path, cam):
@@ -568,3 +589,51 @@ def test_custom_loss_and_loop_values_through_run_tune(tmp_path):
     with pytest.raises(TuneError, match="another loss"):
         run_tune(cfg, out, progress=False, loss_fn=_other_loss)
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+class _StopAfter:
+    """A compiled function that raises ``_Stop`` at its ``n``-th call (a Ctrl-C
+    between generations), with the jit's ``_cache_size``."""
+
+    def __init__(self, fn, n):
+        self.fn, self.n, self.calls = fn, n, 0
+
+    def __call__(self, *args):
+        if self.calls == self.n:
+            raise _Stop
+        self.calls += 1
+        return self.fn(*args)
+
+    def _cache_size(self):
+        return self.fn._cache_size()
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_cma_search_resumes_from_its_last_generation(tmp_path, cam):
+    """CMA-ES in the runner, stopped after its third generation and started
+    again on the same folder: the same candidates and losses as an unbroken run,
+    and the first three generations are not evaluated again."""
+    from jaxservo.tune_runner import cma_search
+
+    cfg, sc, batch = cam
+    fns = _fake_fns(initial_params(cfg)[0] + 0.5, 0.0)
+    budget = 9 * cfg.train_episodes * 6  # 6 generations of 9
+    full = cma_search(cfg, sc, batch, tmp_path / "full", budget, progress=False, fns=fns)
+    part = tmp_path / "part"
+    part.mkdir()
+    stopping = fns._replace(grid=_StopAfter(fns.grid, 3))
+    with pytest.raises(_Stop):
+        cma_search(cfg, sc, batch, part, budget, progress=False, fns=stopping)
+    import pandas as pd
+
+    assert len(pd.read_csv(part / "cma.csv")) == 27 and (part / "cma_state.pkl").exists()
+    counting = fns._replace(grid=_StopAfter(fns.grid, 10**6))
+    resumed = cma_search(cfg, sc, batch, part, budget, progress=False, fns=counting)
+    assert counting.grid.calls == 3  # generations 3, 4, 5 only
+    keep = [*param_names(cfg), "loss", "generation", "point"]
+    a = pd.DataFrame(full["rows"])[keep]
+    pd.testing.assert_frame_equal(a, pd.DataFrame(resumed["rows"])[keep], rtol=1e-14)
+    pd.testing.assert_frame_equal(a, pd.read_csv(part / "cma.csv")[keep], rtol=1e-14)
