@@ -264,7 +264,12 @@ def saturate(v: Array, *, v_max: float = 1.0, w_max: float = jnp.pi / 2) -> Arra
     ``vpRobot::saturateVelocities`` defaults: 1 m/s and 90 deg/s)."""
     check_shape("saturate", "v", v, (6,))
     limits = jnp.asarray([v_max] * 3 + [w_max] * 3, v.dtype)
-    ratio = jnp.max(jnp.abs(v) / limits)
+    r = jnp.abs(v) / limits
+    # The largest ratio by index, not jnp.max: max's gradient divides by the
+    # number of entries equal to the max, which a rematerialised (jax.checkpoint)
+    # and vmapped backward pass can recompute as zero (0/0 in the gradient with
+    # respect to traced limits where they do not bind; seen with tuned v_max).
+    ratio = r[jnp.argmax(r)]
     return v / jnp.maximum(ratio, 1.0)
 
 

@@ -637,3 +637,42 @@ def test_cma_search_resumes_from_its_last_generation(tmp_path, cam):
     a = pd.DataFrame(full["rows"])[keep]
     pd.testing.assert_frame_equal(a, pd.DataFrame(resumed["rows"])[keep], rtol=1e-14)
     pd.testing.assert_frame_equal(a, pd.read_csv(part / "cma.csv")[keep], rtol=1e-14)
+
+
+def test_batched_reverse_gradient_of_unbound_limits_is_finite():
+    """Regression: tuned saturation limits that never bind have a zero gradient,
+    not NaN, in the vmapped, rematerialised reverse pass. With ``jnp.max`` in
+    ``saturate`` every episode of this batch had a NaN derivative for v_max or
+    w_max, while forward mode and the reverse pass without remat gave exactly 0
+    (the limits do not bind); ``saturate`` now takes the largest ratio by index."""
+    d = {
+        "name": "test-unbound-limits",
+        "backend": "camera",
+        "scenario": {
+            "duration": 4.0,
+            "rounding": False,
+            "gain": {"l0": 1.0, "linf": 0.4, "l0_slope": 2.0},
+            "interaction": "current",
+            "depth_source": "true",
+            "v_max": 0.05,
+            "w_max_deg": 15.0,
+        },
+        "poses": {
+            "offset_xy_m": 0.03,
+            "offset_z_m": [-0.1, -0.02],
+            "tilt_deg": 8.0,
+            "roll_deg": [-30.0, 30.0],
+        },
+        "train_episodes": 8,
+        "heldout_episodes": 2,
+        "gain_form": "adaptive",
+        "tune_pi": "none",
+        "also_tune": ["v_max", "w_max_deg"],
+        "grid": {"points": 0},
+    }
+    cfg = config.from_dict(TuneConfig, d)
+    sc, batch, _ = setup(cfg)
+    ev = compiled(cfg).grad(sc, jnp.asarray(initial_params(cfg)), batch)
+    grads = np.asarray(ev.grads)
+    assert np.all(np.isfinite(grads)) and bool(ev.used.all()), grads
+    assert np.all(grads[:, 3:] == 0.0), grads  # neither limit binds in these episodes
