@@ -269,6 +269,23 @@ def merge(cfg: StudyConfig, out: str | Path):
     return table
 
 
+def _summary_head(cfg: StudyConfig, df, devices: int, processes: int, timing: dict | None, figures) -> dict:
+    """The fields both finishing steps (grid and design) start ``summary.json``
+    with: the study, its valid starts and success rate, how it ran, its figures."""
+    ok = df["start_ok"].to_numpy(bool)
+    return {
+        "name": cfg.name,
+        "backend": cfg.backend,
+        "episodes": cfg.n_episodes,
+        "valid_starts": int(ok.sum()),
+        "success_rate": float(df["converged"].to_numpy(bool)[ok].mean()) if ok.any() else float("nan"),
+        "devices_per_process": devices,
+        "processes": processes,
+        "timing": timing or {},
+        "figures": [str(p.name) for p in figures],
+    }
+
+
 def _close(out: Path, summary: dict, failed: list[str], timing: dict | None, text: str) -> dict:
     """The end of both finishing steps (grid and design): the episode rate,
     ``summary.json``, a :class:`FinishError` naming what failed, else the folder
@@ -333,18 +350,9 @@ def finish(
             )
         except Exception as e:
             failed.append(f"the report: {type(e).__name__}: {e}")
-    ok = df["start_ok"].to_numpy(bool)
     summary = {
-        "name": cfg.name,
-        "backend": cfg.backend,
-        "episodes": cfg.n_episodes,
+        **_summary_head(cfg, df, devices, processes, timing, figures),
         "conditions": len(cfg.conditions),
-        "valid_starts": int(ok.sum()),
-        "success_rate": float(df["converged"].to_numpy(bool)[ok].mean()) if ok.any() else float("nan"),
-        "devices_per_process": devices,
-        "processes": processes,
-        "timing": timing or {},
-        "figures": [str(p.name) for p in figures],
         "by_condition": s.to_dict(orient="records") if s is not None else None,
         "failed": failed,
         **io.provenance(),
@@ -438,16 +446,8 @@ def _finish_design(cfg: StudyConfig, out: Path, df, *, timing, devices: int, pro
         except Exception as e:
             failed.append(f"the report: {type(e).__name__}: {e}")
     summary = {
-        "name": cfg.name,
-        "backend": cfg.backend,
-        "episodes": cfg.n_episodes,
+        **_summary_head(cfg, df, devices, processes, timing, figures),
         "design": cfg.design.method,
-        "valid_starts": int(ok.sum()),
-        "success_rate": float(df["converged"].to_numpy(bool)[ok].mean()) if ok.any() else float("nan"),
-        "devices_per_process": devices,
-        "processes": processes,
-        "timing": timing or {},
-        "figures": [str(p.name) for p in figures],
         "indices": indices,
         "failed": failed,
         **io.provenance(),
