@@ -15,9 +15,15 @@ tilts up to ~60 deg; measured on 200 poses while writing the solver):
                       pixels with 0.5 px noise. Measured with 10 steps: max
                       8e-9 (median 1.6e-11); the solvers stop at different
                       points of a flat valley.
-  GRAD_TOL            relative error of jax.jacfwd against central differences
-                      (steps 1e-3 px and 1e-2 px of fx: smaller ones meet the
-                      solver's own convergence, ~1e-11 relative).
+  GRAD_TOL            relative error of jax.jacfwd against Richardson-extrapolated
+                      central differences (steps 1 px and 0.5 px of a pixel, 2 and
+                      1 px of fx). The solved depths carry the solver's own
+                      convergence error, up to ~1e-11 relative (5e-12 m at 0.5 m),
+                      which a difference at step h divides by h: at h = 1e-3 px
+                      that alone is ~2e-5 of the derivative (|dz/du| ~ 3e-5 m/px),
+                      above this bound on some CPUs. At these steps the noise
+                      floor is ~1e-6 and the O(h^4) truncation ~1e-7 (measured on
+                      an AMD EPYC: at most 8e-7 over 5 pixels and fx).
 """
 
 from __future__ import annotations
@@ -124,7 +130,9 @@ def test_through_a_lens():
 
 def test_gradient_matches_finite_differences():
     """The implicit-function gradient at the optimum (noisy pixels: a non-zero
-    residual) against central differences of the solved depths."""
+    residual) against Richardson-extrapolated central differences of the solved
+    depths, ``(4 D(h / 2) - D(h)) / 3`` (steps large enough that the solver's
+    convergence error stays under the tolerance: see GRAD_TOL)."""
     R, t = _poses(1, seed=5)[0]
     uv0 = _pixels(R, t) + np.random.default_rng(6).normal(size=(N, 2)) * NOISE_PX
     plane = PlanarPoints(jnp.asarray(P_O))
@@ -135,18 +143,19 @@ def test_gradient_matches_finite_differences():
 
     z_f = jax.jit(z_of)
     J_uv, J_fx = jax.jit(jax.jacfwd(z_of, argnums=(0, 1)))(jnp.asarray(uv0), jnp.asarray(CAM.fx))
-    h = 1e-3
+
+    def central(f, h):
+        return (np.asarray(f(h)) - np.asarray(f(-h))) / (2 * h)
+
+    def richardson(f, h):
+        return (4 * central(f, h / 2) - central(f, h)) / 3
+
     for i, j in ((0, 0), (5, 1), (15, 0)):
-        d = np.zeros_like(uv0)
-        d[i, j] = h
-        fd = (
-            np.asarray(z_f(jnp.asarray(uv0 + d), CAM.fx)) - np.asarray(z_f(jnp.asarray(uv0 - d), CAM.fx))
-        ) / (2 * h)
+        e = np.zeros_like(uv0)
+        e[i, j] = 1.0
+        fd = richardson(lambda s: z_f(jnp.asarray(uv0 + s * e), CAM.fx), 1.0)
         assert np.abs(np.asarray(J_uv)[:, i, j] - fd).max() < GRAD_TOL * np.abs(fd).max()
-    hf = 1e-2
-    fd = (np.asarray(z_f(jnp.asarray(uv0), CAM.fx + hf)) - np.asarray(z_f(jnp.asarray(uv0), CAM.fx - hf))) / (
-        2 * hf
-    )
+    fd = richardson(lambda s: z_f(jnp.asarray(uv0), CAM.fx + s), 2.0)
     assert np.abs(np.asarray(J_fx) - fd).max() < GRAD_TOL * np.abs(fd).max()
 
 
