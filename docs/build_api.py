@@ -46,6 +46,21 @@ SECTIONS = (
     ("jaxservo.config", "Configuration"),
     ("jaxservo.runtime", "Process setup"),
 )
+#: The configs' modules (importable without JAX), each in the section of the
+#: module that runs its configs (and re-exports them).
+CONFIG_SECTIONS = {
+    "jaxservo.lens_config": "jaxservo.distortion",
+    "jaxservo.scenario_config": "jaxservo.scenario",
+    "jaxservo.study_config": "jaxservo.study",
+    "jaxservo.study_folder": "jaxservo.study_runner",
+    "jaxservo.tune_config": "jaxservo.tune",
+    "jaxservo.board_config": "jaxservo.scene",
+    "jaxservo.calibrate_config": "jaxservo.calibrate",
+    "jaxservo.sensor_config": "jaxservo.sensor",
+    "jaxservo.detect_config": "jaxservo.detect",
+    "jaxservo.fiducial_config": "jaxservo.fiducial",
+    "jaxservo.vision_config": "jaxservo.vision",
+}
 
 
 def _signature(name: str, obj) -> str:
@@ -86,10 +101,13 @@ def _kind(obj) -> str:
 
 def build() -> str:
     by_module: dict[str, list[str]] = {}
+    homes: dict[str, set[str]] = {}  # section module -> the modules of its names
     for name in jaxservo.__all__:
         obj = getattr(jaxservo, name)
-        mod = getattr(obj, "__module__", None) if (inspect.isclass(obj) or callable(obj)) else None
+        home = getattr(obj, "__module__", None) if (inspect.isclass(obj) or callable(obj)) else None
+        mod = CONFIG_SECTIONS.get(home, home)
         by_module.setdefault(mod or "constants", []).append(name)
+        homes.setdefault(mod or "constants", set()).add(home)
     known = {m for m, _ in SECTIONS}
     missing = sorted(set(by_module) - known - {"constants"})
     if missing:
@@ -106,7 +124,8 @@ def build() -> str:
         names = by_module.get(mod, [])
         if not names:
             continue
-        out += [f"## {title}", "", f"`{mod}`", ""]
+        held = ", ".join(f"`{m}`" for m in sorted(homes[mod], key=lambda m: (m != mod, m)))
+        out += [f"## {title}", "", held, ""]
         for name in sorted(names, key=lambda n: (not inspect.isclass(getattr(jaxservo, n)), n.lower())):
             obj = getattr(jaxservo, name)
             doc = inspect.getdoc(obj) or ""

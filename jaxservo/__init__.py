@@ -16,152 +16,380 @@ function is pure and written for one problem; batch it with ``jax.vmap`` and
 compile it with ``jax.jit`` yourself.
 """
 
-from jaxservo.arm import (
-    Arm,
-    camera_jacobian,
-    joint_velocity,
-    load_mj_model,
-    make_arm,
-    manipulability,
-    solve_ik,
-)
-from jaxservo.calibrate import (
-    HAND_EYE_METHODS,
-    CalibrateConfig,
-    CalibrationError,
-    calibrate_intrinsics,
-    detect_charuco,
-    hand_eye,
-    load_calibration,
-    run_calibration,
-)
-from jaxservo.camera import (
-    Camera,
-    camera_to_mujoco,
-    denormalize,
-    flea3,
-    in_view,
-    mujoco_to_camera,
-    normalize,
-    pixel_noise,
-    project,
-    quantize,
-    ray,
-    rotation_mujoco_to_camera,
-    twist_mujoco_to_camera,
-    undistort_pixels,
-)
-from jaxservo.config import ConfigError
-from jaxservo.depth import (
-    DepthResult,
-    TwoTripletResult,
-    depth_from_face,
-    depth_from_plane,
-    depth_from_triplet,
-    newton_triplet,
-    refine_face,
-    triplet_from_rays,
-    two_triplet_depths,
-)
-from jaxservo.detect import Detection, DetectorConfig, detect_square
-from jaxservo.distortion import Distortion, LensConfig, distort, undistort
-from jaxservo.fiducial import (
-    BoardDetection,
-    FiducialConfig,
-    MarkerDetection,
-    board_points,
-    detect_board,
-    detect_markers,
-    grid_board,
-    marker_face,
-    marker_image,
-    marker_points,
-)
-from jaxservo.geometry import (
-    FACE_PAIRS,
-    TRIPLET_123,
-    TRIPLET_124,
-    Cuboid,
-    PlanarPoints,
-    Rectangle,
-    Target,
-    pair_distances,
-    square,
-    triplet_distances,
-)
-from jaxservo.ibvs import (
-    DEPTH_RULES,
-    DEPTH_SOURCES,
-    INTERACTION_FORMS,
-    LEGACY_RULES,
-    Controller,
-    ControllerFactory,
-    ControllerState,
-    Gain,
-    constant_gain,
-    depths_of,
-    estimated_interaction,
-    ibvs_controller,
-    interaction_estimate,
-    interaction_matrix,
-    make_controller,
-    pinv,
-    pinv_apply,
-    saturate,
-)
-from jaxservo.joint_control import PIGains, PIState, pi_torque
-from jaxservo.p3p import p3p_candidates
-from jaxservo.render import (
-    Renderer,
-    RenderError,
-    distort_image,
-    distortion_maps,
-    gl_backend,
-    lens_margin,
-    mujoco_camera,
-)
-from jaxservo.runtime import configure_jax
-from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
-from jaxservo.scenario import RunConfig, build_scenario, episodes_from, run_scenario
-from jaxservo.scene import Board, board_model, board_pose, marker_target_model, marker_texture, set_board_pose
-from jaxservo.sensor import SensorModel, apply_sensor
-from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
-from jaxservo.sim_arm import rollout as rollout_arm
-from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, visp_episode
-from jaxservo.sim_camera import rollout as rollout_camera
-from jaxservo.stats import (
-    condition_summary,
-    error_summary,
-    format_condition_summary,
-    interval_yerr,
-    wilson_interval,
-)
-from jaxservo.study import DesignConfig, DesignFactors, PoseSampling, StudyConfig, episode_metrics
-from jaxservo.study_runner import StudyError, load_study, run_study
-from jaxservo.synthetic import square_image
-from jaxservo.transforms import Pose, se3_exp, so3_exp, so3_log, transform_points, world_to_camera
-from jaxservo.tune import (
-    BaselineConfig,
-    BoundConfig,
-    EpisodeResult,
-    LossConfig,
-    TuneConfig,
-    episode_loss,
-    loss_and_grad,
-)
-from jaxservo.tune_runner import TuneError, load_tune, run_tune
-from jaxservo.vision import (
-    BoardTargetConfig,
-    LensDetector,
-    MarkerTargetConfig,
-    VisionDepthConfig,
-    VisionServoConfig,
-    run_vision_depth,
-    servo_from_images,
-)
-from jaxservo.vision_law import UNIT_CAMERA, Settling, VisionSettings
+import importlib
+import typing
+
+if typing.TYPE_CHECKING:  # the real imports, for static tools; at run time see __getattr__
+    from jaxservo.arm import (
+        Arm,
+        camera_jacobian,
+        joint_velocity,
+        load_mj_model,
+        make_arm,
+        manipulability,
+        solve_ik,
+    )
+    from jaxservo.board_config import Board
+    from jaxservo.calibrate import (
+        CalibrationError,
+        calibrate_intrinsics,
+        detect_charuco,
+        hand_eye,
+        load_calibration,
+        run_calibration,
+    )
+    from jaxservo.calibrate_config import HAND_EYE_METHODS, CalibrateConfig
+    from jaxservo.camera import (
+        Camera,
+        camera_to_mujoco,
+        denormalize,
+        flea3,
+        in_view,
+        mujoco_to_camera,
+        normalize,
+        pixel_noise,
+        project,
+        quantize,
+        ray,
+        rotation_mujoco_to_camera,
+        twist_mujoco_to_camera,
+        undistort_pixels,
+    )
+    from jaxservo.config import ConfigError
+    from jaxservo.depth import (
+        DepthResult,
+        TwoTripletResult,
+        depth_from_face,
+        depth_from_plane,
+        depth_from_triplet,
+        newton_triplet,
+        refine_face,
+        triplet_from_rays,
+        two_triplet_depths,
+    )
+    from jaxservo.detect import Detection, detect_square
+    from jaxservo.detect_config import DetectorConfig
+    from jaxservo.distortion import Distortion, distort, undistort
+    from jaxservo.fiducial import (
+        BoardDetection,
+        MarkerDetection,
+        board_points,
+        detect_board,
+        detect_markers,
+        grid_board,
+        marker_face,
+        marker_image,
+        marker_points,
+    )
+    from jaxservo.fiducial_config import FiducialConfig
+    from jaxservo.geometry import (
+        FACE_PAIRS,
+        TRIPLET_123,
+        TRIPLET_124,
+        Cuboid,
+        PlanarPoints,
+        Rectangle,
+        Target,
+        pair_distances,
+        square,
+        triplet_distances,
+    )
+    from jaxservo.ibvs import (
+        Controller,
+        ControllerFactory,
+        ControllerState,
+        Gain,
+        constant_gain,
+        depths_of,
+        estimated_interaction,
+        ibvs_controller,
+        interaction_estimate,
+        interaction_matrix,
+        make_controller,
+        pinv,
+        pinv_apply,
+        saturate,
+    )
+    from jaxservo.joint_control import PIGains, PIState, pi_torque
+    from jaxservo.lens_config import LensConfig
+    from jaxservo.p3p import p3p_candidates
+    from jaxservo.render import (
+        Renderer,
+        RenderError,
+        distort_image,
+        distortion_maps,
+        gl_backend,
+        lens_margin,
+        mujoco_camera,
+    )
+    from jaxservo.rules import DEPTH_RULES, DEPTH_SOURCES, INTERACTION_FORMS, LEGACY_RULES
+    from jaxservo.runtime import configure_jax
+    from jaxservo.sampling import face_points, sample_face_points, sample_face_pose
+    from jaxservo.scenario import build_scenario, episodes_from, run_scenario
+    from jaxservo.scenario_config import RunConfig
+    from jaxservo.scene import board_model, board_pose, marker_target_model, marker_texture, set_board_pose
+    from jaxservo.sensor import apply_sensor
+    from jaxservo.sensor_config import SensorModel
+    from jaxservo.sim_arm import ArmEpisode, ArmHistory, ArmRollout, ArmSettings
+    from jaxservo.sim_arm import rollout as rollout_arm
+    from jaxservo.sim_camera import VISP, Episode, History, Rollout, ServoSettings, visp_episode
+    from jaxservo.sim_camera import rollout as rollout_camera
+    from jaxservo.stats import (
+        condition_summary,
+        error_summary,
+        format_condition_summary,
+        interval_yerr,
+        wilson_interval,
+    )
+    from jaxservo.study import episode_metrics
+    from jaxservo.study_config import (
+        DesignConfig,
+        DesignFactors,
+        PoseSampling,
+        StudyConfig,
+    )
+    from jaxservo.study_folder import StudyError, load_study
+    from jaxservo.study_runner import run_study
+    from jaxservo.synthetic import square_image
+    from jaxservo.transforms import Pose, se3_exp, so3_exp, so3_log, transform_points, world_to_camera
+    from jaxservo.tune import EpisodeResult, episode_loss, loss_and_grad
+    from jaxservo.tune_config import BaselineConfig, BoundConfig, LossConfig, TuneConfig
+    from jaxservo.tune_runner import TuneError, load_tune, run_tune
+    from jaxservo.vision import LensDetector, run_vision_depth, servo_from_images
+    from jaxservo.vision_config import (
+        BoardTargetConfig,
+        MarkerTargetConfig,
+        VisionDepthConfig,
+        VisionServoConfig,
+    )
+    from jaxservo.vision_law import UNIT_CAMERA, Settling, VisionSettings
 
 __version__ = "0.1.0"
+
+#: The public names by the module that holds them: ``jaxservo.NAME`` imports
+#: its module on first use, so ``import jaxservo`` (and a config module) does
+#: not import JAX, MuJoCo or OpenCV.
+_PUBLIC = {
+    "jaxservo.arm": (
+        "Arm",
+        "camera_jacobian",
+        "joint_velocity",
+        "load_mj_model",
+        "make_arm",
+        "manipulability",
+        "solve_ik",
+    ),
+    "jaxservo.board_config": ("Board",),
+    "jaxservo.calibrate": (
+        "CalibrationError",
+        "calibrate_intrinsics",
+        "detect_charuco",
+        "hand_eye",
+        "load_calibration",
+        "run_calibration",
+    ),
+    "jaxservo.calibrate_config": (
+        "HAND_EYE_METHODS",
+        "CalibrateConfig",
+    ),
+    "jaxservo.camera": (
+        "Camera",
+        "camera_to_mujoco",
+        "denormalize",
+        "flea3",
+        "in_view",
+        "mujoco_to_camera",
+        "normalize",
+        "pixel_noise",
+        "project",
+        "quantize",
+        "ray",
+        "rotation_mujoco_to_camera",
+        "twist_mujoco_to_camera",
+        "undistort_pixels",
+    ),
+    "jaxservo.config": ("ConfigError",),
+    "jaxservo.depth": (
+        "DepthResult",
+        "TwoTripletResult",
+        "depth_from_face",
+        "depth_from_plane",
+        "depth_from_triplet",
+        "newton_triplet",
+        "refine_face",
+        "triplet_from_rays",
+        "two_triplet_depths",
+    ),
+    "jaxservo.detect": (
+        "Detection",
+        "detect_square",
+    ),
+    "jaxservo.detect_config": ("DetectorConfig",),
+    "jaxservo.distortion": (
+        "Distortion",
+        "distort",
+        "undistort",
+    ),
+    "jaxservo.fiducial": (
+        "BoardDetection",
+        "MarkerDetection",
+        "board_points",
+        "detect_board",
+        "detect_markers",
+        "grid_board",
+        "marker_face",
+        "marker_image",
+        "marker_points",
+    ),
+    "jaxservo.fiducial_config": ("FiducialConfig",),
+    "jaxservo.geometry": (
+        "FACE_PAIRS",
+        "TRIPLET_123",
+        "TRIPLET_124",
+        "Cuboid",
+        "PlanarPoints",
+        "Rectangle",
+        "Target",
+        "pair_distances",
+        "square",
+        "triplet_distances",
+    ),
+    "jaxservo.ibvs": (
+        "Controller",
+        "ControllerFactory",
+        "ControllerState",
+        "Gain",
+        "constant_gain",
+        "depths_of",
+        "estimated_interaction",
+        "ibvs_controller",
+        "interaction_estimate",
+        "interaction_matrix",
+        "make_controller",
+        "pinv",
+        "pinv_apply",
+        "saturate",
+    ),
+    "jaxservo.joint_control": (
+        "PIGains",
+        "PIState",
+        "pi_torque",
+    ),
+    "jaxservo.lens_config": ("LensConfig",),
+    "jaxservo.p3p": ("p3p_candidates",),
+    "jaxservo.render": (
+        "Renderer",
+        "RenderError",
+        "distort_image",
+        "distortion_maps",
+        "gl_backend",
+        "lens_margin",
+        "mujoco_camera",
+    ),
+    "jaxservo.rules": (
+        "DEPTH_RULES",
+        "DEPTH_SOURCES",
+        "INTERACTION_FORMS",
+        "LEGACY_RULES",
+    ),
+    "jaxservo.runtime": ("configure_jax",),
+    "jaxservo.sampling": (
+        "face_points",
+        "sample_face_points",
+        "sample_face_pose",
+    ),
+    "jaxservo.scenario": (
+        "build_scenario",
+        "episodes_from",
+        "run_scenario",
+    ),
+    "jaxservo.scenario_config": ("RunConfig",),
+    "jaxservo.scene": (
+        "board_model",
+        "board_pose",
+        "marker_target_model",
+        "marker_texture",
+        "set_board_pose",
+    ),
+    "jaxservo.sensor": ("apply_sensor",),
+    "jaxservo.sensor_config": ("SensorModel",),
+    "jaxservo.sim_arm": (
+        "ArmEpisode",
+        "ArmHistory",
+        "ArmRollout",
+        "ArmSettings",
+        "rollout_arm",
+    ),
+    "jaxservo.sim_camera": (
+        "VISP",
+        "Episode",
+        "History",
+        "Rollout",
+        "ServoSettings",
+        "visp_episode",
+        "rollout_camera",
+    ),
+    "jaxservo.stats": (
+        "condition_summary",
+        "error_summary",
+        "format_condition_summary",
+        "interval_yerr",
+        "wilson_interval",
+    ),
+    "jaxservo.study": ("episode_metrics",),
+    "jaxservo.study_config": (
+        "DesignConfig",
+        "DesignFactors",
+        "PoseSampling",
+        "StudyConfig",
+    ),
+    "jaxservo.study_folder": ("StudyError", "load_study"),
+    "jaxservo.study_runner": ("run_study",),
+    "jaxservo.synthetic": ("square_image",),
+    "jaxservo.transforms": (
+        "Pose",
+        "se3_exp",
+        "so3_exp",
+        "so3_log",
+        "transform_points",
+        "world_to_camera",
+    ),
+    "jaxservo.tune": (
+        "EpisodeResult",
+        "episode_loss",
+        "loss_and_grad",
+    ),
+    "jaxservo.tune_config": (
+        "BaselineConfig",
+        "BoundConfig",
+        "LossConfig",
+        "TuneConfig",
+    ),
+    "jaxservo.tune_runner": (
+        "TuneError",
+        "load_tune",
+        "run_tune",
+    ),
+    "jaxservo.vision": (
+        "LensDetector",
+        "run_vision_depth",
+        "servo_from_images",
+    ),
+    "jaxservo.vision_config": (
+        "BoardTargetConfig",
+        "MarkerTargetConfig",
+        "VisionDepthConfig",
+        "VisionServoConfig",
+    ),
+    "jaxservo.vision_law": (
+        "UNIT_CAMERA",
+        "Settling",
+        "VisionSettings",
+    ),
+}
+#: Public names bound to another name in their module.
+_RENAMED = {"rollout_arm": "rollout", "rollout_camera": "rollout"}
+_MODULE_OF = {name: module for module, names in _PUBLIC.items() for name in names}
 
 __all__ = [
     "Arm",
@@ -328,3 +556,25 @@ __all__ = [
     "wilson_interval",
     "world_to_camera",
 ]
+
+
+def __getattr__(name: str):
+    """``jaxservo.NAME``: a public name, imported from its module on first use
+    (then bound here), or the submodule ``jaxservo.NAME``."""
+    module = _MODULE_OF.get(name)
+    if module is None:
+        if not name.startswith("__"):
+            try:
+                return importlib.import_module(f"{__name__}.{name}")
+            except ModuleNotFoundError as e:
+                if e.name != f"{__name__}.{name}":
+                    raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), _RENAMED.get(name, name))
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    """The public names and what is bound here."""
+    return sorted(set(globals()) | set(__all__))

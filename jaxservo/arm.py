@@ -125,6 +125,13 @@ def _cast_floats(tree, dtype):
         if isinstance(x, np.ndarray | np.generic) and np.issubdtype(x.dtype, np.floating):
             return x.astype(dtype)
         if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+            if not isinstance(x, jax.core.Tracer) and not x.weak_type:
+                # Concrete arrays (the model) without an eager XLA program per
+                # shape: unchanged, or widened on the host (exact).
+                if x.dtype == dtype:
+                    return x
+                if jnp.dtype(dtype).itemsize > x.dtype.itemsize:
+                    return jax.device_put(np.asarray(x).astype(dtype), x.sharding)
             return x.astype(dtype)
         return x
 
@@ -157,19 +164,21 @@ def make_arm(m: mujoco.MjModel, camera: Camera | None = None, dtype=None) -> Arm
         cam = m.camera("eye").id
         width, height = (int(x) for x in m.cam_resolution[cam])
         f = 0.5 * height / np.tan(np.deg2rad(float(m.cam_fovy[cam])) / 2)
-        camera = Camera(f, f, (width - 1) / 2, (height - 1) / 2, width=width, height=height)
+        c = lambda x: np.float64(x)  # NumPy scalars: cast below without an XLA program
+        camera = Camera(c(f), c(f), c((width - 1) / 2), c((height - 1) / 2), width=width, height=height)
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
     R_w_f = d.site_xmat[flange].reshape(3, 3)
-    R_w_c = np.asarray(rotation_mujoco_to_camera(jnp.asarray(d.site_xmat[eye].reshape(3, 3))))
+    # rotation_mujoco_to_camera in NumPy (a sign flip of two columns: exact).
+    R_w_c = d.site_xmat[eye].reshape(3, 3) * np.array([1.0, -1.0, -1.0])
     R_f_c = R_w_f.T @ R_w_c
     t_f_c = R_w_f.T @ (d.site_xpos[eye] - d.site_xpos[flange])
     R_w_o = np.stack([d.site_xmat[m.site(n).id].reshape(3, 3) for n in TARGET_BODIES])
     t_w_o = np.stack([d.site_xpos[m.site(n).id] for n in TARGET_BODIES])
     if m.nu != m.nv or np.any(m.actuator_trnid[:, 0] != np.arange(m.nv)):
         raise ValueError("make_arm expects one motor per joint, in joint order")
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.asarray(1.0).dtype
-    a = lambda x: jnp.asarray(x, dtype)
+    dtype = jnp.dtype(dtype) if dtype is not None else jnp.dtype(jax.dtypes.canonicalize_dtype(np.float64))
+    a = lambda x: jax.device_put(np.asarray(x, dtype))  # host arrays: no eager XLA program
     with mjx_scope():
         mx = _cast_floats(mjx.put_model(m, device=_local_device()), dtype)
     return Arm(
@@ -186,8 +195,15 @@ def make_arm(m: mujoco.MjModel, camera: Camera | None = None, dtype=None) -> Arm
         flange_site=int(flange),
         flange_body=int(m.site_bodyid[flange]),
         dt=float(m.opt.timestep),
-        constrained=bool(mjx.make_data(mx, device=_local_device())._impl.efc_J.shape[0] > 0),
+        constrained=_constraint_rows(mx) > 0,
     )
+
+
+def _constraint_rows(mx: mjx.Model) -> int:
+    """The number of constraint rows of ``mjx.make_data(mx)`` (its shapes only:
+    no arrays made, no XLA program compiled)."""
+    with mjx_scope():
+        return int(jax.eval_shape(lambda: mjx.make_data(mx, device=_local_device()))._impl.efc_J.shape[0])
 
 
 def target_face(target: str):

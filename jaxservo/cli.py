@@ -218,13 +218,15 @@ def _resumable(name: str, config: type, run) -> _Job:
 
 
 def _jobs() -> dict[str, _Job]:
-    from jaxservo.calibrate import CalibrateConfig
-    from jaxservo.compare import CompareConfig
-    from jaxservo.paper import DepthTablesConfig
-    from jaxservo.scenario import RunConfig
-    from jaxservo.study import StudyConfig
-    from jaxservo.tune import TuneConfig
-    from jaxservo.vision import VisionDepthConfig, VisionServoConfig
+    """The commands; their config modules import neither JAX nor MuJoCo nor
+    OpenCV, so a refused config is refused at once."""
+    from jaxservo.calibrate_config import CalibrateConfig
+    from jaxservo.compare_config import CompareConfig
+    from jaxservo.paper_config import DepthTablesConfig
+    from jaxservo.scenario_config import RunConfig
+    from jaxservo.study_config import StudyConfig
+    from jaxservo.tune_config import TuneConfig
+    from jaxservo.vision_config import VisionDepthConfig, VisionServoConfig
 
     own_dtype = lambda c: c.dtype  # noqa: E731
     return {
@@ -283,7 +285,6 @@ def _distributed(args) -> int:
 def _drive(job: _Job, args) -> int:
     from jaxservo import config as cfgmod
     from jaxservo import io
-    from jaxservo.runtime import configure_jax
 
     path = _config_path(args)
     cls = job.config
@@ -302,6 +303,9 @@ def _drive(job: _Job, args) -> int:
     )
     # The folder is checked before the (slower) scenario checks, and again when claimed.
     io.check_folder(out, job.name, resumable=job.resumable, force=args.force)
+    # Only now JAX: the checks above import neither it nor MuJoCo nor OpenCV.
+    from jaxservo.runtime import configure_jax
+
     configure_jax(job.dtype(cfg), _host_devices(args))
     pid = _distributed(args)
     try:
@@ -328,10 +332,12 @@ def _drive(job: _Job, args) -> int:
 
 
 def _merge(args) -> int:
-    from jaxservo.runtime import configure_jax
-    from jaxservo.study_runner import finish, load_study
+    from jaxservo.study_folder import load_study
 
     cfg = load_study(args.dir)
+    from jaxservo.runtime import configure_jax
+    from jaxservo.study_runner import finish
+
     configure_jax(cfg.scenario.dtype)
     summary = finish(cfg, args.dir)
     print(summary["text"])
@@ -366,6 +372,23 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_BAD_INPUT)
 
 
+class _Version(argparse.Action):
+    """``--version``, whose version is looked up only when asked (it takes a while)."""
+
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(
+            option_strings,
+            argparse.SUPPRESS,
+            nargs=0,
+            default=argparse.SUPPRESS,
+            help="show program's version number and exit",
+        )
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"jaxservo {_version()}", flush=True)
+        parser.exit()
+
+
 def _parser() -> argparse.ArgumentParser:
     doc = __doc__.split("\n\n")
     parser = _Parser(
@@ -374,7 +397,7 @@ def _parser() -> argparse.ArgumentParser:
         epilog=doc[-1].replace("``", "'"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--version", action="version", version=f"jaxservo {_version()}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     def job_parser(name: str, help_: str, positional: bool = False, **kw) -> argparse.ArgumentParser:
@@ -476,18 +499,30 @@ def _main(argv: list[str] | None) -> int:
         _err(str(e))
         return EXIT_BAD_INPUT
     except Exception as e:
-        from jaxservo.calibrate import CalibrationError
-        from jaxservo.render import RenderError
-        from jaxservo.study_runner import FinishError, StudyError
-        from jaxservo.tune_runner import TuneError
-
-        if isinstance(e, StudyError | TuneError) and not isinstance(e, FinishError):
+        finish = _raised(e, "jaxservo.study_runner:FinishError")
+        if _raised(e, "jaxservo.study_folder:StudyError", "jaxservo.tune_runner:TuneError") and not finish:
             _err(str(e))
             return EXIT_BAD_INPUT
-        if isinstance(e, RenderError | OSError | FinishError | CalibrationError):
+        if (
+            finish
+            or isinstance(e, OSError)
+            or _raised(e, "jaxservo.render:RenderError", "jaxservo.calibrate:CalibrationError")
+        ):
             _err(f"{type(e).__name__}: {e}")
             return 1
         raise
+
+
+def _raised(e: BaseException, *classes: str) -> bool:
+    """Whether ``e`` is an instance of one of ``classes`` (``"module:Class"``),
+    without importing a module (importing JAX would cost seconds): an exception
+    of a class whose module was never imported cannot have been raised."""
+    for name in classes:
+        module, _, cls = name.partition(":")
+        mod = sys.modules.get(module)
+        if mod is not None and isinstance(e, getattr(mod, cls)):
+            return True
+    return False
 
 
 if __name__ == "__main__":

@@ -6,11 +6,9 @@ plain dicts; printing and files are the caller's.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Callable
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -18,50 +16,10 @@ import numpy as np
 
 from jaxservo.baselines import opencv_face_from_p3p, opencv_ippe_square
 from jaxservo.camera import Camera, flea3, project
-from jaxservo.config import Seed, require
+from jaxservo.compare_config import CompareConfig
 from jaxservo.depth import depth_from_face, two_triplet_depths
 from jaxservo.geometry import square
 from jaxservo.sampling import sample_face_points
-
-
-@dataclasses.dataclass(frozen=True)
-class CompareConfig:
-    """The OpenCV comparison. Saved with its results.
-
-    Attributes:
-      poses: random square poses (in view) per pixel mode.
-      depth_range: [min, max] depth of the square's centre [m].
-      max_tilt_deg: largest tilt away from fronto-parallel [deg].
-      side: the square's side [m].
-      wrong_root_threshold: a chosen solution whose worst relative depth error
-        exceeds this is counted as a wrong root.
-      seed: PRNG seed.
-      dtype: jaxservo's float type.
-    """
-
-    poses: int = 10_000
-    depth_range: tuple[float, float] = (0.2, 0.7)
-    max_tilt_deg: float = 60.0
-    side: float = 0.02
-    wrong_root_threshold: float = 0.05
-    seed: Seed = 1
-    dtype: Literal["float32", "float64"] = "float64"
-
-    def check(self, prefix: str = "") -> None:
-        p = prefix
-        require(1 <= self.poses <= 10**6, p + "poses", "an integer in [1, 10**6]", self.poses)
-        lo, hi = self.depth_range
-        require(0 < lo <= hi, p + "depth_range", "0 < min <= max (metres)", list(self.depth_range))
-        require(
-            0 <= self.max_tilt_deg < 90, p + "max_tilt_deg", "an angle in [0, 90) degrees", self.max_tilt_deg
-        )
-        require(self.side > 0, p + "side", "a positive side length in metres", self.side)
-        require(
-            self.wrong_root_threshold > 0,
-            p + "wrong_root_threshold",
-            "a positive fraction",
-            self.wrong_root_threshold,
-        )
 
 
 def _summary(z_est: np.ndarray, ok: np.ndarray, z_true: np.ndarray, thr: float, seconds: float) -> dict:

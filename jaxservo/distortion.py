@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo._checks import check_shape
-from jaxservo.config import require
+from jaxservo.lens_config import LensConfig as LensConfig  # re-exported: its old home
 
 Array = jax.Array
 
@@ -238,28 +238,3 @@ def undistort(dist: Distortion, xy_d: Array, iterations: int = UNDISTORT_ITERATI
     check_shape("undistort", "xy_d", xy_d, (..., 2))
     x, y, conv = _undistort(dist, xy_d[..., 0], xy_d[..., 1], iterations)
     return jnp.stack([x, y], axis=-1), conv
-
-
-@dataclasses.dataclass(frozen=True)
-class LensConfig:
-    """The camera's lens distortion (OpenCV's Brown-Conrady model, coefficient
-    order and meaning as ``cv2.projectPoints``'s ``distCoeffs``; docs/model.md
-    section 1): radial ``k1, k2, k3``, tangential ``p1, p2``, rational ``k4, k5, k6``."""
-
-    k1: float = 0.0
-    k2: float = 0.0
-    p1: float = 0.0
-    p2: float = 0.0
-    k3: float = 0.0
-    k4: float = 0.0
-    k5: float = 0.0
-    k6: float = 0.0
-
-    def check(self, prefix: str = "") -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            require(abs(v) <= 10.0, prefix + f.name, "a coefficient in [-10, 10]", v)
-
-    def distortion(self, dtype=None) -> Distortion:
-        d = Distortion(**dataclasses.asdict(self))
-        return d if dtype is None else d.astype(dtype)

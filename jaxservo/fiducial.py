@@ -63,24 +63,16 @@ import cv2
 import numpy as np
 
 from jaxservo import detect
-from jaxservo.config import require
+from jaxservo.fiducial_config import DICTIONARIES, OPENCV_REFINEMENTS
+from jaxservo.fiducial_config import FiducialConfig as FiducialConfig  # re-exported: its old home
 from jaxservo.geometry import Rectangle, square
 
 #: Index of OpenCV's corner (c0 top-left, c1 top-right, c2 bottom-right, c3
 #: bottom-left) for each of jaxservo's vertices 1-4: ``uv = corners[OPENCV_TO_LABEL]``.
 OPENCV_TO_LABEL = (0, 3, 1, 2)
 
-#: The names of ``cv2.aruco``'s predefined dictionaries (``DICT_4X4_50`` ...
-#: ``DICT_APRILTAG_36h11``), as :class:`FiducialConfig`'s ``dictionary`` takes them.
-DICTIONARIES = tuple(sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_")))
-
 #: OpenCV's corner refinements, by :attr:`FiducialConfig.opencv_refinement`.
-_OPENCV_REFINEMENT = {
-    "none": cv2.aruco.CORNER_REFINE_NONE,
-    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
-    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
-    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
-}
+_OPENCV_REFINEMENT = {n: getattr(cv2.aruco, f"CORNER_REFINE_{n.upper()}") for n in OPENCV_REFINEMENTS}
 
 #: The profile reaches this many blur sigmas plus a pixel beyond the edge (the square's).
 _BAND_SIGMAS = detect._BAND_SIGMAS
@@ -106,85 +98,6 @@ _DT_SUB = 16
 #: point's clearance (distance to white), at most :data:`_DEEP_POINTS` of them.
 _DEEP_FRACTION = 0.85
 _DEEP_POINTS = 96
-
-
-@dataclasses.dataclass(frozen=True)
-class FiducialConfig:
-    """Settings of :func:`detect_markers` and :func:`detect_board`.
-
-    Attributes:
-      dictionary: the ``cv2.aruco`` predefined dictionary, by name
-        (:data:`DICTIONARIES`: ``DICT_APRILTAG_36h11``, ``DICT_4X4_50``, ...).
-      border_bits: the marker's black border, in cells (OpenCV's ``markerBorderBits``).
-      opencv_refinement: OpenCV's own corner refinement before the edge fit:
-        ``none`` (its contour polygon), ``subpix``, ``contour`` or ``apriltag``.
-      refine: apply the edge fit (False: OpenCV's corners, labelled, as they are).
-      min_side_px: markers with a shorter side are refused [px].
-      min_contrast: smallest grey-level difference between the black border and
-        the white around it.
-      band_px: smallest half-length of the cross-edge profile [px].
-      edge_margin: fraction of each side left out at either end (near the corners).
-      quiet_zone: the white margin around each marker [cells of the marker]
-        (OpenCV asks for at least one); the profiles outside stay
-        :data:`_WHITE_SIGMAS` blur sigmas within it, and a marker whose margin
-        is narrower than 5.5 sigmas is refused (its white level could not be
-        measured). The default suits ``marker_image(..., quiet_px=2 pixels //
-        marker_cells(...))``. :func:`detect_board` takes the smaller of this
-        and a ``GridBoard``'s separation.
-      max_line_rms_px: largest rms distance of a side's edge points to its line [px].
-      max_corner_shift_px: largest distance from OpenCV's corner to the refined
-        one [px] (plus 1.5 measured blur sigmas).
-      gamma: the camera's output gamma, linearized before the fit (as
-        :class:`jaxservo.DetectorConfig`'s; 1: linear).
-    """
-
-    dictionary: str = "DICT_APRILTAG_36h11"
-    border_bits: int = 1
-    opencv_refinement: str = "none"
-    refine: bool = True
-    min_side_px: float = 24.0
-    min_contrast: float = 40.0
-    band_px: float = 4.0
-    edge_margin: float = 0.15
-    quiet_zone: float = 2.0
-    max_line_rms_px: float = 0.35
-    max_corner_shift_px: float = 3.0
-    gamma: float = 1.0
-
-    def check(self, prefix: str = "") -> None:
-        p = prefix
-        require(
-            isinstance(self.dictionary, str) and self.dictionary in DICTIONARIES,
-            p + "dictionary",
-            "a cv2.aruco dictionary name such as 'DICT_APRILTAG_36h11' or 'DICT_4X4_50'",
-            self.dictionary,
-        )
-        require(
-            1 <= self.border_bits <= 4, p + "border_bits", "an integer in [1, 4] [cells]", self.border_bits
-        )
-        require(
-            isinstance(self.opencv_refinement, str) and self.opencv_refinement in _OPENCV_REFINEMENT,
-            p + "opencv_refinement",
-            "one of " + ", ".join(map(repr, _OPENCV_REFINEMENT)),
-            self.opencv_refinement,
-        )
-        require(self.min_side_px >= 8, p + "min_side_px", "a side >= 8 px", self.min_side_px)
-        require(
-            0 < self.min_contrast < 255, p + "min_contrast", "a grey level in (0, 255)", self.min_contrast
-        )
-        require(self.band_px >= 1, p + "band_px", "a half-length >= 1 px", self.band_px)
-        require(0 <= self.edge_margin < 0.5, p + "edge_margin", "a fraction in [0, 0.5)", self.edge_margin)
-        require(0 < self.quiet_zone <= 100, p + "quiet_zone", "a margin in (0, 100] [cells]", self.quiet_zone)
-        require(
-            self.max_line_rms_px > 0, p + "max_line_rms_px", "a positive distance [px]", self.max_line_rms_px
-        )
-        require(
-            self.max_corner_shift_px > 0,
-            p + "max_corner_shift_px",
-            "a positive distance [px]",
-            self.max_corner_shift_px,
-        )
-        require(0.2 <= self.gamma <= 5, p + "gamma", "in [0.2, 5] (1: linear levels)", self.gamma)
 
 
 class MarkerDetection(NamedTuple):
@@ -458,7 +371,10 @@ def _detect(image, d: cv2.aruco.Dictionary, cfg: FiducialConfig) -> list[MarkerD
     return out
 
 
-def detect_markers(image: np.ndarray, cfg: FiducialConfig = FiducialConfig()) -> list[MarkerDetection]:
+def detect_markers(
+    image: np.ndarray,
+    cfg: FiducialConfig = FiducialConfig(),  # noqa: B008 (a frozen dataclass)
+) -> list[MarkerDetection]:
     """The markers of ``cfg.dictionary`` in ``image`` ((H, W) grey or (H, W, 3)
     RGB, uint8), sorted by ID: one :class:`MarkerDetection` each, corners in
     label order (vertex 1 the marker's top-left corner, :data:`OPENCV_TO_LABEL`),
@@ -523,7 +439,11 @@ def board_points(board) -> np.ndarray:
     return _board_ids_points(board)[1].reshape(-1, 3)
 
 
-def detect_board(image: np.ndarray, board, cfg: FiducialConfig = FiducialConfig()) -> BoardDetection:
+def detect_board(
+    image: np.ndarray,
+    board,
+    cfg: FiducialConfig = FiducialConfig(),  # noqa: B008 (a frozen dataclass)
+) -> BoardDetection:
     """The refined corners of the markers of ``board`` (a ``cv2.aruco.Board``)
     found in ``image`` and their object points (:func:`board_points`), matched:
     the markers are found with the board's own dictionary (``cfg.dictionary`` is

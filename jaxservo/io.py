@@ -25,7 +25,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 #: The file that says which job owns a folder and whether it finished.
@@ -47,10 +46,10 @@ def plain_data(x: Any) -> Any:
         return {str(k): plain_data(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
         return [plain_data(v) for v in x]
-    if isinstance(x, np.ndarray) or hasattr(x, "__array__"):
+    if hasattr(x, "__array__"):  # NumPy and JAX arrays, NumPy scalars
+        import numpy as np
+
         return plain_data(np.asarray(x).tolist())
-    if isinstance(x, np.generic):
-        return plain_data(x.item())
     if isinstance(x, float) and not math.isfinite(x):
         return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
     return x
@@ -110,6 +109,8 @@ def write_yaml(path: str | Path, data: Any) -> Path:
 
 def write_npz(path: str | Path, arrays: dict) -> Path:
     """Write named arrays to ``path`` (``.npz``) atomically."""
+    import numpy as np
+
     with atomic_open(path, "wb") as f:
         np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
     return Path(path)

@@ -12,13 +12,19 @@ are the caller's (``plots``, ``io``, ``cli``).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
+import hashlib
+import importlib
+import json
 import math
+import os
+import struct
+import sys
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,212 +32,17 @@ import numpy as np
 
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
-from jaxservo.config import ConfigError, Note, Seed, require
-from jaxservo.distortion import LensConfig
+from jaxservo.config import ConfigError, Note
 from jaxservo.geometry import Target
-from jaxservo.ibvs import DEPTH_RULES, LEGACY_RULES, Gain, form_index, rule_pair, source_index
+from jaxservo.ibvs import DEPTH_SOURCES, INTERACTION_FORMS, LEGACY_RULES
 from jaxservo.joint_control import PIGains
+from jaxservo.lens_config import LensConfig as LensConfig  # re-exported: its old home
+from jaxservo.scenario_config import GainConfig as GainConfig  # re-exported: its old home
+from jaxservo.scenario_config import RunConfig
 from jaxservo.sim_arm import ArmEpisode, ArmRollout, ArmSettings, rollout
 from jaxservo.sim_camera import Episode
 from jaxservo.transforms import Pose, so3_exp, world_to_camera
-from jaxservo.vision_law import LAW_FIELDS, VisionSettings
-
-
-@dataclasses.dataclass(frozen=True)
-class GainConfig:
-    """Vision gain ``lambda(x) = (l0 - linf) exp(-l0_slope x / (l0 - linf)) + linf``;
-    ``l0 = linf`` is a constant gain (the paper's P-type loop)."""
-
-    l0: float = 0.5
-    linf: float = 0.5
-    l0_slope: float = 0.0
-
-    def check(self, prefix: str = "") -> None:
-        require(self.linf > 0, prefix + "linf", "a positive gain", self.linf)
-        require(self.l0 >= self.linf, prefix + "l0", "a gain >= linf", self.l0)
-        require(self.l0_slope >= 0, prefix + "l0_slope", "a slope >= 0", self.l0_slope)
-
-    def gain(self) -> Gain:
-        return Gain(self.l0, self.linf, self.l0_slope)
-
-
-@dataclasses.dataclass(frozen=True)
-class RunConfig:
-    """One arm scenario: the paper's experiment by default. Saved with its results.
-
-    Attributes:
-      target: ``square`` (the paper's 2 cm square) or ``cuboid`` (its top face).
-      desired_depth: camera-to-target distance at the desired pose [m].
-      desired_tilt_deg: tilt of the desired viewing direction about the target's
-        x and y axes [deg]; desired_roll_deg: about the optical axis.
-      initial_offset: initial camera position in the desired camera frame [m]
-        (negative z: farther from the target).
-      initial_rotation_deg: rotation vector of the initial camera relative to the
-        desired one, in the desired camera frame [deg].
-      duration: episode length [s].
-      camera_rate: vision rate [Hz]; physics_dt: physics step [s].
-      latency_frames: 0, or 1 for a one-frame vision latency.
-      interaction: the form of ``L_hat``, one of :data:`jaxservo.INTERACTION_FORMS`
-        (``paper``: the paper's ``L(s, (Z* + Z) / 2)``).
-      depth_source: the depths ``Z`` in it, one of :data:`jaxservo.DEPTH_SOURCES`
-        (``estimated``: the depth solver's).
-      depth_rule: deprecated (one release): a legacy rule name of
-        :data:`jaxservo.ibvs.LEGACY_RULES`, which sets ``interaction`` and
-        ``depth_source`` to its pair (docs/model.md section 2) and is then null.
-      depth_method: ``paper`` (two triplets) or ``refine`` (least squares).
-      rounding, noise_px: integer pixels; Gaussian pixel noise [px].
-      z_const: the ``constant`` depth source's depth [m].
-      gain: the vision gain.
-      kp, ki: PI gains of the six joints [N m s/rad], [N m/rad].
-      v_max, w_max_deg: camera twist saturation [m/s], [deg/s].
-      continuity_rate: the continuity term's rate ``mu`` [1/s] (a per-episode
-        value, ``episode.mu``), or null.
-      damping_max: the arm's largest damping of its camera Jacobian's inverse
-        (:class:`jaxservo.ArmSettings`; the arm backend only).
-      settle_px: settling band on the largest vertex pixel error [px].
-      settle_dwell_s: settling dwell [s]: an episode settled when the error
-        stayed inside the band for at least this long up to its end (so an
-        error that only enters the band in the last frames is not settled;
-        :func:`jaxservo.vision_law.settling`).
-      joint_limits: enforce joint limits as constraints (not differentiable)
-        instead of flagging them.
-      compare_rules: also run the same episode under each rule of
-        :data:`COMPARED_RULES` (one vmapped batch) and report each one's settling.
-      lens: the camera's lens distortion (null: the ideal pinhole of the MJCF's
-        camera). Images are projected through it, and the controller, which is
-        told the same lens unless a study factor says otherwise, undistorts.
-      calibration: null (the controller is told the true camera and hand-eye
-        transform), or the path (from the working directory) of a
-        ``calibration.yaml`` written by ``jaxservo calibrate``: the controller's
-        intrinsics, lens and hand-eye transform are then the calibrated ones.
-      calibration_method: which of the file's hand-eye results to use (one of
-        :data:`jaxservo.calibrate.HAND_EYE_METHODS`).
-      seed: PRNG seed of the pixel noise.
-      dtype: float32 or float64.
-    """
-
-    target: Literal["square", "cuboid"] = "square"
-    desired_depth: float = 0.30
-    desired_tilt_deg: tuple[float, float] = (0.0, 0.0)
-    desired_roll_deg: float = 0.0
-    initial_offset: tuple[float, float, float] = (0.03, -0.02, -0.15)
-    initial_rotation_deg: tuple[float, float, float] = (4.0, -6.0, 30.0)
-    duration: float = 20.0
-    camera_rate: float = 30.0
-    physics_dt: float = 0.001
-    latency_frames: int = 0
-    interaction: Literal["current", "desired", "mean", "paper", "constant"] = "paper"
-    depth_source: Literal["true", "estimated", "constant"] = "estimated"
-    depth_rule: str | None = None
-    depth_method: Literal["paper", "refine"] = "paper"
-    rounding: bool = True
-    noise_px: float = 0.0
-    z_const: float = 0.3
-    gain: GainConfig = GainConfig()
-    kp: tuple[float, float, float, float, float, float] = (200.0, 200.0, 100.0, 20.0, 20.0, 20.0)
-    ki: tuple[float, float, float, float, float, float] = (2000.0, 2000.0, 1000.0, 200.0, 200.0, 200.0)
-    v_max: float = 0.25
-    w_max_deg: float = 30.0
-    continuity_rate: float | None = None
-    damping_max: float = 0.05
-    settle_px: float = 1.0
-    settle_dwell_s: float = 0.5
-    joint_limits: bool = False
-    compare_rules: bool = True
-    lens: LensConfig | None = None
-    calibration: str | None = None
-    calibration_method: Literal["TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS"] = "ANDREFF"
-    seed: Seed = 0
-    dtype: Literal["float32", "float64"] = "float64"
-
-    def __post_init__(self):
-        if self.depth_rule in LEGACY_RULES:
-            form, source = rule_pair(self.depth_rule)
-            warnings.warn(
-                f"config field 'depth_rule: {self.depth_rule}' is deprecated: it means"
-                f" 'interaction: {form}' and 'depth_source: {source}'",
-                FutureWarning,
-                stacklevel=3,
-            )
-            object.__setattr__(self, "interaction", form)
-            object.__setattr__(self, "depth_source", source)
-            object.__setattr__(self, "depth_rule", None)
-
-    def check(self, prefix: str = "") -> None:
-        p = prefix
-        require(
-            self.depth_rule is None,
-            p + "depth_rule",
-            "null, or (deprecated) one of " + ", ".join(DEPTH_RULES),
-            self.depth_rule,
-        )
-        require(
-            0.05 <= self.desired_depth <= 1.0,
-            p + "desired_depth",
-            "a depth in [0.05, 1] m",
-            self.desired_depth,
-        )
-        require(0 < self.duration <= 600, p + "duration", "a duration in (0, 600] s", self.duration)
-        require(0 < self.physics_dt <= 0.01, p + "physics_dt", "a time step in (0, 0.01] s", self.physics_dt)
-        require(
-            0 < self.camera_rate <= 0.5 / self.physics_dt,
-            p + "camera_rate",
-            f"a rate in (0, {0.5 / self.physics_dt:g}] Hz (at most half the physics rate)",
-            self.camera_rate,
-        )
-        require(self.latency_frames in (0, 1), p + "latency_frames", "0 or 1", self.latency_frames)
-        require(self.noise_px >= 0, p + "noise_px", "a noise level >= 0 px", self.noise_px)
-        require(self.z_const > 0, p + "z_const", "a positive depth [m]", self.z_const)
-        for name in ("kp", "ki"):
-            for i, g in enumerate(getattr(self, name)):
-                require(g > 0, f"{p}{name}[{i}]", "a positive gain", g)
-        require(self.v_max > 0, p + "v_max", "a positive speed [m/s]", self.v_max)
-        require(self.w_max_deg > 0, p + "w_max_deg", "a positive rate [deg/s]", self.w_max_deg)
-        require(
-            self.continuity_rate is None or self.continuity_rate > 0,
-            p + "continuity_rate",
-            "a positive rate or null",
-            self.continuity_rate,
-        )
-        require(self.damping_max >= 0, p + "damping_max", "a damping >= 0", self.damping_max)
-        require(self.settle_px > 0, p + "settle_px", "a positive band [px]", self.settle_px)
-        require(self.settle_dwell_s >= 0, p + "settle_dwell_s", "a dwell >= 0 s", self.settle_dwell_s)
-        self.gain.check(p + "gain.")
-        if self.lens is not None:
-            self.lens.check(p + "lens.")
-        require(
-            self.calibration is None or Path(self.calibration).is_file(),
-            p + "calibration",
-            "null or an existing calibration.yaml (written by jaxservo calibrate)",
-            self.calibration,
-        )
-
-    def vision(self, *, threshold: float = 0.0) -> VisionSettings:
-        """The vision law of this scenario (both simulators)."""
-        return VisionSettings(
-            rate=self.camera_rate,
-            threshold=threshold,
-            settle_px=self.settle_px,
-            settle_dwell_s=self.settle_dwell_s,
-            v_max=self.v_max,
-            w_max=math.radians(self.w_max_deg),
-            depth_method=self.depth_method,
-        )
-
-    def settings(self) -> ArmSettings:
-        """The arm's loop settings of this scenario."""
-        return ArmSettings(vision=self.vision(), damping_max=self.damping_max)
-
-    def frame_period(self, dt: float | None = None) -> float:
-        """The camera frame period [s]: whole physics steps of ``dt`` (default
-        ``physics_dt``, the arm's step) nearest ``1 / camera_rate``."""
-        dt = self.physics_dt if dt is None else dt
-        return self.settings().steps_per_frame(dt) * dt
-
-    def frames(self, arm: Arm | None = None) -> int:
-        """Camera frames in ``duration`` at the physics step of ``arm`` (default ``physics_dt``)."""
-        return int(math.ceil(self.duration / self.frame_period(None if arm is None else arm.dt)))
-
+from jaxservo.vision_law import LAW_FIELDS
 
 #: The fields that define the desired and the initial camera pose (named
 #: together when the pose cannot be reached or the target is not in view).
@@ -287,11 +98,66 @@ def rule_label(interaction: str, depth_source: str) -> str:
 def _image(camera: Camera, p_w, T_w_c: Pose, rounding: bool):
     p_c = world_to_camera(T_w_c, p_w)
     uv = project(camera, p_c)
-    return (quantize(uv) if rounding else uv), p_c[:, 2], bool(jnp.all(in_view(camera, p_c)))
+    return (quantize(uv) if rounding else uv), p_c[:, 2], jnp.all(in_view(camera, p_c))
 
 
-#: :func:`jaxservo.solve_ik` compiled once per process and arm structure, shared
-#: by every scenario built.
+def _setup(arm: Arm, depth, tilt, roll, rotation, offset, q_home, solves, *, target: str, rounding: bool):
+    """The numbers of :func:`build_scenario` in one program: the target's face and
+    pose, the desired camera pose (:func:`jaxservo.arm.look_at`) and the initial one
+    (``rotation`` (3,) [rad], ``offset`` (3,) [m] in the desired camera frame),
+    both poses' inverse kinematics (a scan of two :func:`jaxservo.arm.solve_ik`
+    solves, compiled once: the desired one from ``q_home``, the initial one from
+    its solution), the desired image and both poses' visibility. The config's
+    numbers are arguments: one program (and persistent-cache entry) for every
+    scenario of the same ``target`` and ``rounding``."""
+    dtype = arm.q_min.dtype
+    idx, p_o, face = target_face(target)
+    p_o = jnp.asarray(p_o, dtype)
+    R_w_o, t_w_o = arm.R_w_o[idx], arm.t_w_o[idx]
+    p_w = Pose(R_w_o, t_w_o) @ p_o
+    R_s, t_s = look_at(t_w_o, R_w_o, depth, tilt, roll)
+    R_0, t_0 = R_s @ so3_exp(rotation), t_s + R_s @ offset
+
+    R, t = jnp.stack([R_s, R_0]), jnp.stack([t_s, t_0])
+    nv = q_home.shape[0]
+
+    def ik(i, c):
+        q, qs, oks, errs = c
+        q, ok, err = solve_ik(arm, R[i], t[i], q)
+        return q, qs.at[i].set(q), oks.at[i].set(ok), errs.at[i].set(err)
+
+    # A loop whose trip count (2, an argument) XLA cannot see: not unrolled, so the
+    # solver is compiled once (a scan of two was unrolled: 2.6x the compile time).
+    init = (q_home, jnp.zeros((2, nv), q_home.dtype), jnp.zeros(2, bool), jnp.zeros(2, q_home.dtype))
+    _, q, ok, err = jax.lax.fori_loop(0, solves, ik, init)
+    uv_star, z_star, visible = _image(arm.camera, p_w, Pose(R_s, t_s), rounding)
+    visible_0 = _image(arm.camera, p_w, Pose(R_0, t_0), False)[2]
+    return dict(
+        p_o=p_o,
+        face=jax.tree.map(lambda x: jnp.asarray(x, dtype), face),
+        R_w_o=R_w_o,
+        t_w_o=t_w_o,
+        R_s=R_s,
+        t_s=t_s,
+        q=q,
+        ok=ok,
+        err=err,
+        uv_star=uv_star,
+        z_star=z_star,
+        visible=jnp.stack([visible, visible_0]),
+    )
+
+
+@functools.cache
+def setup_program():
+    """:func:`_setup` jitted (made on first use, not at import): the one XLA
+    program :func:`build_scenario` runs, compiled once per process and arm
+    structure, shared by every scenario built."""
+    return jax.jit(_setup, static_argnames=("target", "rounding"))
+
+
+#: :func:`jaxservo.solve_ik` jitted on its own (one pose); :func:`build_scenario`
+#: solves both of its poses inside :func:`setup_program`.
 solve_ik_compiled = jax.jit(solve_ik, static_argnames=("iterations", "tol"))
 
 
@@ -322,68 +188,79 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         arm = dataclasses.replace(
             arm, camera=dataclasses.replace(arm.camera, distortion=cfg.lens.distortion(dtype))
         )
-    f = lambda x: jnp.asarray(x, dtype)
-    idx, p_o, face = target_face(cfg.target)
-    p_o = f(p_o)
-    R_w_o, t_w_o = arm.R_w_o[idx], arm.t_w_o[idx]
-    p_w = Pose(R_w_o, t_w_o) @ p_o
-    R_s, t_s = look_at(
-        t_w_o,
-        R_w_o,
-        f(cfg.desired_depth),
-        f(np.deg2rad(cfg.desired_tilt_deg)),
-        f(np.deg2rad(cfg.desired_roll_deg)),
+    # Host values in and out: no eager XLA program per operation; the arrays
+    # kept are fresh device arrays (a jit output's sharding would change the
+    # lowered programs that take them, and their cache keys).
+    host = lambda x: np.asarray(x, dtype)  # noqa: E731
+    dev = lambda x: jax.device_put(host(x))  # noqa: E731
+    args = (
+        arm,
+        host(cfg.desired_depth),
+        host(np.deg2rad(cfg.desired_tilt_deg)),
+        host(np.deg2rad(cfg.desired_roll_deg)),
+        host(np.deg2rad(cfg.initial_rotation_deg)),
+        host(cfg.initial_offset),
+        host(HOME_Q),
+        np.int32(2),  # solves: both poses (a traced count: see _setup)
     )
-    q_star, ok, err = solve_ik_compiled(arm, R_s, t_s, f(HOME_Q))
-    if not bool(ok):
+    static = dict(target=cfg.target, rounding=bool(cfg.rounding))
+    run = _exported_program("setup", lambda *a: setup_program()(*a, **static), args, tuple(static.items()))
+    out = jax.device_get(run() if run is not None else setup_program()(*args, **static))
+    if not out["ok"][0]:
         raise ConfigError(
             DESIRED_POSE_FIELDS,
             "a desired camera pose the arm reaches within its joint ranges",
-            Note(f"an unreachable pose (inverse-kinematics residual {float(err):.2g})"),
+            Note(f"an unreachable pose (inverse-kinematics residual {float(out['err'][0]):.2g})"),
         )
-    uv_star, z_star, visible = _image(arm.camera, p_w, Pose(R_s, t_s), cfg.rounding)
-    if not visible:
+    if not out["visible"][0]:
         raise ConfigError(
             DESIRED_POSE_FIELDS,
             "a desired pose from which the target's four vertices are in view",
             (cfg.desired_depth, cfg.desired_tilt_deg, cfg.desired_roll_deg),
         )
-    R_off = so3_exp(f(np.deg2rad(cfg.initial_rotation_deg)))
-    R_0, t_0 = R_s @ R_off, t_s + R_s @ f(cfg.initial_offset)
-    # A fresh host array as the seed: a jit output's sharding would change the
-    # lowered program (and its cache key) from the first call's.
-    q0, ok, err = solve_ik_compiled(arm, R_0, t_0, f(np.asarray(q_star)))
-    if not bool(ok):
+    if not out["ok"][1]:
         raise ConfigError(
             INITIAL_POSE_FIELDS,
             "an initial camera pose the arm reaches within its joint ranges",
-            Note(f"an unreachable pose (inverse-kinematics residual {float(err):.2g})"),
+            Note(f"an unreachable pose (inverse-kinematics residual {float(out['err'][1]):.2g})"),
         )
-    if not _image(arm.camera, p_w, Pose(R_0, t_0), False)[2]:
+    if not out["visible"][1]:
         raise ConfigError(
             INITIAL_POSE_FIELDS,
             "an initial pose from which the target's four vertices are in view",
             (cfg.initial_offset, cfg.initial_rotation_deg),
         )
+    face = jax.tree.map(dev, out["face"])
     episode = ArmEpisode(
-        q0=q0,
-        R_w_o=R_w_o,
-        t_w_o=t_w_o,
-        uv_star=uv_star,
-        z_star=z_star,
-        interaction=cfg.interaction,
-        depth_source=cfg.depth_source,
-        mu=None if cfg.continuity_rate is None else f(cfg.continuity_rate),
-        gain=jax.tree.map(f, cfg.gain.gain()),
-        pi=PIGains(f(cfg.kp), f(cfg.ki)),
-        noise_px=f(cfg.noise_px),
-        rounding=jnp.asarray(cfg.rounding),
-        z_const=f(cfg.z_const),
-        latency=jnp.asarray(cfg.latency_frames == 1),
-        face_model=jax.tree.map(f, face),
+        q0=dev(out["q"][1]),
+        R_w_o=dev(out["R_w_o"]),
+        t_w_o=dev(out["t_w_o"]),
+        uv_star=dev(out["uv_star"]),
+        z_star=dev(out["z_star"]),
+        interaction=jax.device_put(np.int32(_index("interaction", INTERACTION_FORMS, cfg.interaction))),
+        depth_source=jax.device_put(np.int32(_index("depth_source", DEPTH_SOURCES, cfg.depth_source))),
+        mu=None if cfg.continuity_rate is None else dev(cfg.continuity_rate),
+        gain=jax.tree.map(dev, cfg.gain.gain()),
+        pi=PIGains(dev(cfg.kp), dev(cfg.ki)),
+        noise_px=dev(cfg.noise_px),
+        rounding=jax.device_put(np.asarray(cfg.rounding)),
+        z_const=dev(cfg.z_const),
+        latency=jax.device_put(np.asarray(cfg.latency_frames == 1)),
+        face_model=face,
         **_controller_model(cfg, arm),
     )
-    return Scenario(arm, Target(p_o, jax.tree.map(f, face)), episode, q_star, R_s, t_s)
+    return Scenario(
+        arm, Target(dev(out["p_o"]), face), episode, dev(out["q"][0]), dev(out["R_s"]), dev(out["t_s"])
+    )
+
+
+def _index(kind: str, names: tuple[str, ...], value) -> int:
+    """:func:`jaxservo.ibvs.form_index` / ``source_index`` on the host (a Python int)."""
+    if isinstance(value, str):
+        if value not in names:
+            raise ValueError(f"{kind} must be one of {names}, got {value!r}")
+        return names.index(value)
+    return int(value)
 
 
 def _controller_model(cfg: RunConfig, arm: Arm) -> dict:
@@ -482,6 +359,251 @@ def summarize(r: ArmRollout, arm: Arm) -> dict:
     }
 
 
+def _same_key_data(seed: int, n: int) -> np.ndarray:
+    """The key data of ``n`` copies of ``jax.random.key(seed)`` (``jax.random.key_data``,
+    a host array). With the default threefry PRNG it is ``(seed >> 32, seed &
+    0xFFFFFFFF)``, made on the host (no eager XLA program)."""
+    if jax.config.jax_default_prng_impl == "threefry2x32" and 0 <= seed < 2**32:
+        data = np.array([seed >> 32, seed & 0xFFFFFFFF], np.uint32)
+    else:
+        data = np.asarray(jax.random.key_data(jax.random.key(seed)))
+    return np.repeat(data[None], n, axis=0)
+
+
+def _export_path(kind: str, parts: tuple) -> Path | None:
+    """Where :func:`_exported_program` keeps a traced program: in the persistent
+    compilation cache's folder (None when none is configured), named by a hash of
+    ``parts`` (their reprs), this package's sources, the entry format, the
+    versions of JAX, jaxlib and MuJoCo and the JAX options that change tracing."""
+    root = jax.config.jax_compilation_cache_dir
+    if not root:
+        return None
+    import jaxlib
+    import mujoco
+
+    h = hashlib.sha256(_EXPORT_MAGIC)
+    for src in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(src.name.encode() + src.read_bytes())
+    opts = sorted((k, repr(v)) for k, v in jax.config.values.items() if "cache" not in k and "log" not in k)
+    h.update(repr((jax.__version__, jaxlib.__version__, mujoco.__version__, opts)).encode())
+    for part in parts:
+        h.update(part if isinstance(part, bytes) else repr(part).encode())
+    return Path(root).expanduser() / "jaxservo_export" / f"{kind}-{h.hexdigest()[:32]}.jxe"
+
+
+#: The first bytes of an entry of :func:`_exported_program` (its format's version).
+_EXPORT_MAGIC = b"jaxservo-export 2\n"
+#: After the magic: the lengths of the tree's JSON and of the serialized program.
+_EXPORT_LENGTHS = struct.Struct("<QQ")
+
+
+def _type_name(t: type) -> str:
+    return f"{t.__module__}:{t.__qualname__}"
+
+
+def _is_namedtuple(t: type) -> bool:
+    return issubclass(t, tuple) and hasattr(t, "_fields")
+
+
+def _meta_json(x):
+    """A custom node's static data as JSON: scalars and tuples of them only."""
+    if x is None or (type(x) in (bool, int, float, str)):
+        return x
+    if type(x) is tuple:
+        return [_meta_json(y) for y in x]
+    raise TypeError(f"not a JSON scalar or tuple: {type(x)}")
+
+
+def _meta_key(x):
+    """A custom node's static data as JSON for a cache key (never decoded): also
+    enums, bytes and NumPy arrays (by hash), wrapped ones too (MJX's static arrays)."""
+    if isinstance(x, enum.Enum):
+        return [_type_name(type(x)), _meta_key(x.value)]
+    if x is None or isinstance(x, bool | int | float | str):
+        return x
+    if isinstance(x, bytes):
+        return ["bytes", hashlib.sha256(x).hexdigest()]
+    if isinstance(x, tuple | list):
+        return [type(x).__name__, [_meta_key(y) for y in x]]
+    a = getattr(x, "array", x)
+    if isinstance(a, np.ndarray | np.generic) and a.dtype.kind not in "OV":
+        a = np.ascontiguousarray(a)
+        return ["array", a.dtype.str, a.shape, hashlib.sha256(a.tobytes()).hexdigest()]
+    raise TypeError(f"no cache key for {type(x)}")
+
+
+def _tree_json(treedef, meta: Callable = _meta_json):
+    """``treedef`` as JSON: ``"*"`` a leaf, null a None; otherwise ``{"kind":
+    tuple | list | dict | namedtuple | custom, "type": "module:qualname" (the last
+    two), "keys" (dict), "meta": the static data (custom, by ``meta``), "children"}``."""
+    nd = treedef.node_data()
+    if nd is None:
+        return "*"
+    t, data = nd
+    if t is type(None):
+        return None
+    node: dict = {"kind": t.__name__}
+    if t is dict:
+        if not all(type(k) is str for k in data):
+            raise TypeError("dict keys other than strings")
+        node["keys"] = list(data)
+    elif t not in (tuple, list):
+        node["kind"] = "namedtuple" if _is_namedtuple(t) else "custom"
+        node["type"] = _type_name(t)
+        if node["kind"] == "custom":
+            node["meta"] = meta(data)
+    node["children"] = [_tree_json(c, meta) for c in treedef.children()]
+    return node
+
+
+def _jaxservo_type(name: str, kind: str) -> type:
+    """The type ``module:qualname`` of a tree's node: a NamedTuple (``kind``
+    namedtuple) or a registered dataclass (custom) defined in a ``jaxservo``
+    module; anything else raises."""
+    module, _, qualname = name.partition(":")
+    parts = module.split(".")
+    if parts[0] != "jaxservo" or not all(p.isidentifier() and not p.startswith("__") for p in parts):
+        raise TypeError(f"not a jaxservo type: {name!r}")
+    t = sys.modules.get(module) or importlib.import_module(module)
+    for p in qualname.split("."):
+        if not p.isidentifier():
+            raise TypeError(f"not a jaxservo type: {name!r}")
+        t = getattr(t, p)
+    ok = _is_namedtuple(t) if kind == "namedtuple" else dataclasses.is_dataclass(t)
+    if not (isinstance(t, type) and ok and _type_name(t) == name):
+        raise TypeError(f"not a jaxservo {kind}: {name!r}")
+    return t
+
+
+def _tree_from_json(node):
+    """The treedef of :func:`_tree_json`'s ``node``; nodes other than builtin
+    tuples, lists, dicts, None and :func:`_jaxservo_type`'s types raise."""
+    if node == "*":
+        return jax.tree.structure(0)
+    if node is None:
+        return jax.tree.structure(None)
+    kind = node["kind"]
+    kids = [_tree_from_json(c) for c in node["children"]]
+    if kind in ("tuple", "list"):
+        nd = (tuple if kind == "tuple" else list), None
+    elif kind == "dict":
+        keys = node["keys"]
+        if not (all(type(k) is str for k in keys) and len(keys) == len(kids)):
+            raise TypeError("bad dict node")
+        nd = dict, keys
+    elif kind in ("namedtuple", "custom"):
+        t = _jaxservo_type(node["type"], kind)
+        tup = lambda x: tuple(map(tup, x)) if type(x) is list else x  # noqa: E731
+        nd = t, (None if kind == "namedtuple" else tup(node["meta"]))
+    else:
+        raise TypeError(f"bad node kind {kind!r}")
+    treedef = jax.tree_util.PyTreeDef.from_node_data_and_children(jax.tree_util.default_registry, nd, kids)
+    if _tree_json(treedef) != node:
+        raise TypeError("a tree that does not encode back to its JSON")
+    return treedef
+
+
+def _read_export(path: Path):
+    """``(Exported, output treedef)`` of an entry of :func:`_exported_program`;
+    a file that is not one (corrupt, truncated, foreign) raises."""
+    data = path.read_bytes()
+    n0, n1 = len(_EXPORT_MAGIC), len(_EXPORT_MAGIC) + _EXPORT_LENGTHS.size
+    if not data.startswith(_EXPORT_MAGIC) or len(data) < n1 + 32:
+        raise ValueError("not an export entry")
+    n_tree, n_blob = _EXPORT_LENGTHS.unpack(data[n0:n1])
+    digest, body = data[n1 : n1 + 32], data[n1 + 32 :]
+    if len(body) != n_tree + n_blob or hashlib.sha256(body).digest() != digest:
+        raise ValueError("a corrupt export entry")
+    out_tree = _tree_from_json(json.loads(body[:n_tree].decode()))
+    return jax.export.deserialize(bytearray(body[n_tree:])), out_tree
+
+
+def _write_export(path: Path, blob: bytes, out_tree) -> None:
+    """Write an entry (atomically: a temporary file renamed)."""
+    tree = json.dumps(_tree_json(out_tree), separators=(",", ":")).encode()
+    body = tree + bytes(blob)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    header = _EXPORT_MAGIC + _EXPORT_LENGTHS.pack(len(tree), len(blob)) + hashlib.sha256(body).digest()
+    tmp.write_bytes(header + body)
+    tmp.replace(path)
+
+
+#: The programs :func:`_exported_program` compiled in this process, by file.
+_EXPORTED: dict[Path, tuple] = {}
+
+
+def _exported_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callable[[], object] | None:
+    """``fun(*args)`` compiled, as ``run() -> fun(*args)``, through a traced program
+    kept in the persistent compilation cache's folder; None when no cache is
+    configured, or on any failure (the caller then runs its jitted function).
+
+    The first process traces and lowers ``fun`` on the arguments' leaves
+    (``jax.export``, flat in and out) and writes one file, named
+    (:func:`_export_path`) by ``kind``, ``parts`` (the static settings), the
+    arguments' tree (:func:`_tree_json`, static arrays by hash) and shapes: a
+    checksummed header, the output tree as JSON and the serialized program
+    (StableHLO and array shapes). Later processes load it and skip tracing and
+    lowering (most of a warm start); XLA's executable comes from the
+    compilation cache. Loading runs no Python code from the file: only the
+    arrays' program, and a tree of builtin tuples, lists, dicts, None and
+    ``jaxservo``'s NamedTuples and dataclasses (:func:`_tree_from_json`); an
+    entry failing a check is deleted and ignored. Every process runs the
+    deserialized program, so the results are the same. ``args``: pytrees of
+    arrays (no key arrays)."""
+    leaves, treedef = jax.tree.flatten(args)
+    try:
+        avals = [(np.shape(x), str(np.result_type(x))) for x in leaves]
+        in_key = json.dumps(_tree_json(treedef, _meta_key), sort_keys=True)
+        path = _export_path(kind, (in_key, avals, *parts))
+        if path is None:
+            return None
+        if path in _EXPORTED:  # compiled in this process already
+            c, out_tree = _EXPORTED[path]
+            return lambda: jax.tree.unflatten(out_tree, c(*leaves))
+        if path.is_file():
+            try:
+                exported, out_tree = _read_export(path)
+            except Exception:
+                path.unlink(missing_ok=True)  # the next process writes it again
+                raise
+        else:
+            box = {}
+
+            def flat(*xs):
+                ys, box["tree"] = jax.tree.flatten(fun(*jax.tree.unflatten(treedef, xs)))
+                return ys
+
+            specs = [jax.ShapeDtypeStruct(np.shape(x), np.result_type(x)) for x in leaves]
+            blob = jax.export.export(jax.jit(flat))(*specs).serialize()
+            out_tree = box["tree"]
+            _write_export(path, blob, out_tree)
+            exported = jax.export.deserialize(blob)
+        if len(exported.out_avals) != out_tree.num_leaves:
+            raise ValueError("an output tree that does not match the program")
+        c = jax.jit(exported.call).lower(*leaves).compile()
+    except Exception:  # noqa: BLE001 (no cache, or a stale or unreadable entry: the caller's jit)
+        return None
+    _EXPORTED[path] = c, out_tree
+    return lambda: jax.tree.unflatten(out_tree, c(*leaves))
+
+
+def _compiled_rollout(arm: Arm, target: Target, eps: ArmEpisode, key_data: np.ndarray, *, frames, settings):
+    """:func:`rollout_batch` compiled for these arguments (``key_data``: of the
+    keys, :func:`_same_key_data`), as ``run() -> ArmRollout``; through the
+    persistent cache's traced program where there is one (:func:`_exported_program`)."""
+
+    def fun(a, t, e, kd):
+        return rollout_batch(a, t, e, jax.random.wrap_key_data(kd), frames=frames, settings=settings)
+
+    run = _exported_program("rollout", fun, (arm, target, eps, key_data), (frames, settings))
+    if run is not None:
+        return run
+    keys = jax.random.wrap_key_data(key_data)
+    c = rollout_batch.lower(arm, target, eps, keys, frames=frames, settings=settings).compile()
+    return lambda: c(arm, target, eps, keys)
+
+
 def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: None):
     """Run ``cfg``: returns ``(summary dict, rollout of the configured episode as
     numpy arrays)``. With ``compare_rules`` the episode runs once per depth rule
@@ -494,19 +616,19 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     own = (cfg.interaction, cfg.depth_source)
     pairs = COMPARED_RULES + ((own,) if own not in COMPARED_RULES else ()) if cfg.compare_rules else (own,)
     rules = [rule_label(*p) for p in pairs]
-    eps = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(rules),) + jnp.shape(x)), sc.episode)
+    # The batch is built on the host: no eager XLA program per field.
+    eps = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], len(rules), axis=0), sc.episode)
     eps = eps._replace(
-        interaction=jnp.stack([form_index(f) for f, _ in pairs]),
-        depth_source=jnp.stack([source_index(s) for _, s in pairs]),
+        interaction=np.array([_index("interaction", INTERACTION_FORMS, f) for f, _ in pairs], np.int32),
+        depth_source=np.array([_index("depth_source", DEPTH_SOURCES, s) for _, s in pairs], np.int32),
     )
-    key = jax.random.key(cfg.seed)
-    keys = jax.vmap(lambda _: key)(jnp.arange(len(rules)))  # the same noise for every rule
+    key_data = _same_key_data(cfg.seed, len(rules))  # the same noise for every rule
     progress(f"compiling the rollout ({len(rules)} episode(s), {frames} frames x {n} physics steps)")
     t1 = time.perf_counter()
-    compiled = rollout_batch.lower(sc.arm, sc.target, eps, keys, frames=frames, settings=settings).compile()
+    compiled = _compiled_rollout(sc.arm, sc.target, eps, key_data, frames=frames, settings=settings)
     t2 = time.perf_counter()
     progress(f"compiled in {t2 - t1:.1f} s; running")
-    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(sc.arm, sc.target, eps, keys)))
+    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled()))
     t3 = time.perf_counter()
     progress(f"ran {len(rules) * frames * n} physics steps in {t3 - t2:.2f} s")
     pick = lambda i: jax.tree.map(lambda x: x[i], out)

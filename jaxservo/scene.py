@@ -29,104 +29,19 @@ rendered images).
 
 from __future__ import annotations
 
-import dataclasses
-
 import cv2
 import mujoco
 import numpy as np
 
 from jaxservo import fiducial
 from jaxservo.arm import load_mj_model, model_path
-from jaxservo.config import require
+from jaxservo.board_config import Board as Board  # re-exported: its old home
 
 #: Geom name of the board.
 BOARD_GEOM = "board"
 #: The printed face's frame in the geom's frame: the box's +z face is printed;
 #: MuJoCo maps the texture's row 0 to the face's +y edge, so b = (x, -y, -z) of g.
 _R_G_B = np.diag([1.0, -1.0, -1.0])
-
-
-@dataclasses.dataclass(frozen=True)
-class Board:
-    """A ChArUco board (a config section too).
-
-    Attributes:
-      squares_x, squares_y: chessboard squares along x and y.
-      square_mm: side of a square [mm].
-      marker_mm: side of an ArUco marker inside a white square [mm].
-      dictionary: OpenCV's predefined ArUco dictionary (``cv2.aruco.DICT_*`` name).
-      margin_squares: white border around the chessboard [squares].
-      texels_per_square: texture resolution (each square is exactly this many texels,
-        so its corners are texel boundaries).
-      thickness_mm: the box's thickness [mm].
-    """
-
-    squares_x: int = 7
-    squares_y: int = 5
-    square_mm: float = 25.0
-    marker_mm: float = 18.0
-    dictionary: str = "DICT_4X4_50"
-    margin_squares: float = 0.5
-    texels_per_square: int = 96
-    thickness_mm: float = 2.0
-
-    def check(self, prefix: str = "") -> None:
-        p = prefix
-        for name in ("squares_x", "squares_y"):
-            v = getattr(self, name)
-            require(3 <= v <= 20, p + name, "an integer in [3, 20]", v)
-        require(1.0 <= self.square_mm <= 200.0, p + "square_mm", "a length in [1, 200] mm", self.square_mm)
-        require(
-            0.2 * self.square_mm <= self.marker_mm < self.square_mm,
-            p + "marker_mm",
-            "a length in [0.2, 1) x square_mm",
-            self.marker_mm,
-        )
-        names = [n for n in dir(_aruco()) if n.startswith("DICT_")]
-        require(self.dictionary in names, p + "dictionary", "an OpenCV DICT_* name", self.dictionary)
-        require(0.0 <= self.margin_squares <= 3.0, p + "margin_squares", "in [0, 3]", self.margin_squares)
-        require(
-            16 <= self.texels_per_square <= 256,
-            p + "texels_per_square",
-            "an integer in [16, 256]",
-            self.texels_per_square,
-        )
-        require(0.1 <= self.thickness_mm <= 20.0, p + "thickness_mm", "in [0.1, 20] mm", self.thickness_mm)
-
-    @property
-    def size(self) -> tuple[float, float]:
-        """The chessboard's width and height [m] (without the margin)."""
-        s = self.square_mm * 1e-3
-        return self.squares_x * s, self.squares_y * s
-
-    def opencv(self):
-        """The ``cv2.aruco.CharucoBoard`` (lengths in metres)."""
-        aruco = _aruco()
-        dictionary = aruco.getPredefinedDictionary(getattr(aruco, self.dictionary))
-        return aruco.CharucoBoard(
-            (self.squares_x, self.squares_y), self.square_mm * 1e-3, self.marker_mm * 1e-3, dictionary
-        )
-
-    def corners(self) -> np.ndarray:
-        """The inner chessboard corners ``((squares_x - 1) (squares_y - 1), 3)`` [m] in
-        the board frame, row-major (their ChArUco ids)."""
-        return np.asarray(self.opencv().getChessboardCorners(), np.float64).reshape(-1, 3)
-
-    def image(self) -> np.ndarray:
-        """The printed face, ``(H, W)`` uint8, row 0 at the board's y = -margin: the
-        chessboard of ``texels_per_square`` texels a square plus a white margin."""
-        n = self.texels_per_square
-        img = self.opencv().generateImage(
-            (self.squares_x * n, self.squares_y * n), marginSize=0, borderBits=1
-        )
-        pad = int(round(self.margin_squares * n))
-        return np.pad(img, pad, constant_values=255)
-
-
-def _aruco():
-    import cv2
-
-    return cv2.aruco
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
@@ -162,7 +77,12 @@ def _grey_material(spec, name: str, img: np.ndarray):
 
 
 def board_model(
-    board: Board = Board(), R_w_b=None, t_w_b=None, *, path=None, joint_limits: bool = False
+    board: Board = Board(),  # noqa: B008 (a frozen dataclass)
+    R_w_b=None,
+    t_w_b=None,
+    *,
+    path=None,
+    joint_limits: bool = False,
 ) -> mujoco.MjModel:
     """The shipped model (or the MJCF at ``path``) plus the ``board`` geom.
 

@@ -61,10 +61,10 @@ from jaxservo.study import (
     design_rows,
     episode_metrics,
 )
-
-
-class StudyError(RuntimeError):
-    """A study folder cannot be used as asked (another study's, or incomplete)."""
+from jaxservo.study_folder import (  # load_study: re-exported, its old home
+    StudyError,
+    load_study,  # noqa: F401
+)
 
 
 class FinishError(StudyError):
@@ -453,18 +453,3 @@ def _finish_design(cfg: StudyConfig, out: Path, df, *, timing, devices: int, pro
         **io.provenance(),
     }
     return _close(out, summary, failed, timing, text)
-
-
-def load_study(out: str | Path) -> StudyConfig:
-    """The resolved :class:`StudyConfig` saved in the study folder ``out``
-    (``out/config.yaml``), e.g. to merge or summarise it again. Raises
-    :class:`StudyError` if ``out`` is not a study folder."""
-    out = Path(out)
-    if not out.is_dir():
-        raise StudyError(f"{out}: not a folder (expected a study folder)")
-    job = io.read_job(out)
-    if job is not None and job.get("job") != "study":
-        raise StudyError(f"{out}: holds a '{job.get('job')}' result, not a study")
-    if not (out / "config.yaml").is_file() or not (out / "chunks").is_dir():
-        raise StudyError(f"{out}: not a study folder (expected config.yaml and chunks/)")
-    return cfgmod.load(StudyConfig, out / "config.yaml")
