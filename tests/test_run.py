@@ -1,27 +1,45 @@
 """``jaxservo run``, the main job: the paper's arm experiment converges and
 writes its figures, summary and resolved config; bad configs name their field."""
 
+import hashlib
 import json
+import os
 from pathlib import Path
 
+import hypothesis
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
+from jax import monitoring
 
 from jaxservo import config as cfgmod
+from jaxservo import scenario
 from jaxservo.cli import main
-from jaxservo.scenario import RunConfig, build_scenario, solve_ik_compiled
+from jaxservo.geometry import Rectangle, Target
+from jaxservo.scenario import RunConfig, build_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
+#: One entry per XLA compilation (or persistent-cache load) in this process.
+COMPILES: list[float] = []
+monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **kw: (
+        COMPILES.append(duration) if event == "/jax/core/compile/backend_compile_duration" else None
+    )
+)
 
 
 def test_jaxservo_run_converges_and_writes_its_outputs(tmp_path, capsys):
     out = tmp_path / "run"
-    solve_ik_compiled.clear_cache()
+    n0 = len(COMPILES)
     assert main(["run", "--out", str(out)]) == 0  # the built-in paper scenario
-    # Both poses' inverse kinematics (built twice: the check, then the run) ran one program.
-    assert solve_ik_compiled._cache_size() == 1
+    # A handful of XLA programs (issue 27): the scenario's setup (both poses' inverse
+    # kinematics and the desired image in one program, built twice: the check, then
+    # the run), the rollout, and no eager operation per array.
+    assert len(COMPILES) - n0 <= 10
     printed = capsys.readouterr().out
     assert str(out) in printed and "settled: True" in printed
     res = json.loads((out / "summary.json").read_text())
@@ -91,3 +109,150 @@ def test_legacy_depth_rule_maps_to_its_pair(tmp_path, rule):
     with pytest.warns(FutureWarning, match=f"interaction: {form}.*depth_source: {source}"):
         old = cfgmod.load(RunConfig, p)
     assert old == RunConfig(interaction=form, depth_source=source) and old.depth_rule is None
+
+
+# The traced programs kept in the cache folder (scenario._exported_program):
+# checked on a tiny function (the rollout's compile is long).
+
+
+def _tiny(x, target, d):
+    _TRACES.append(1)
+    face = jax.tree.map(lambda v: v * 2, target.face)
+    return {"t": Target(target.p_o * x, face), "l": [x + 1, None, (jnp.sin(d["a"]),)], "n": None}
+
+
+_TRACES: list[int] = []
+_TINY_ARGS = (
+    np.float64(1.5),
+    Target(np.arange(12.0).reshape(4, 3), Rectangle(np.float64(0.02), np.float64(0.03))),
+    {"a": np.linspace(0.0, 1.0, 5)},
+)
+
+
+def _tiny_run():
+    """``_tiny`` through its kept program, or None (the caller's jit)."""
+    return scenario._exported_program("tiny", _tiny, _TINY_ARGS, ("test",))
+
+
+def _assert_same(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    assert isinstance(a["t"], Target) and isinstance(a["t"].face, Rectangle)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.fixture
+def export_cache(tmp_path):
+    """A fresh cache folder for the kept programs; the process's one restored after."""
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    try:
+        yield tmp_path / "jaxservo_export"
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+        for p in [p for p in scenario._EXPORTED if tmp_path in p.parents]:
+            del scenario._EXPORTED[p]
+
+
+def _forget(path):
+    """As a new process: nothing compiled or traced in this one."""
+    scenario._EXPORTED.pop(path, None)
+    jax.clear_caches()
+
+
+def test_kept_program_loads_with_the_jits_results(export_cache):
+    want = jax.jit(_tiny)(*_TINY_ARGS)
+    n = len(_TRACES)
+    run = _tiny_run()  # traced, lowered, written
+    assert run is not None and len(_TRACES) == n + 1
+    (path,) = export_cache.glob("tiny-*.jxe")
+    assert path.read_bytes().startswith(scenario._EXPORT_MAGIC)
+    _assert_same(run(), want)
+    _forget(path)
+    run = _tiny_run()  # loaded: not traced again
+    assert run is not None and len(_TRACES) == n + 1
+    _assert_same(run(), want)
+    assert _tiny_run() is not None and len(_TRACES) == n + 1  # this process's compiled one
+
+
+def _entry(export_cache):
+    """The kept program's file, its bytes and its results (written once)."""
+    run = _tiny_run()
+    (path,) = export_cache.glob("tiny-*.jxe")
+    return path, path.read_bytes(), run()
+
+
+def _assert_falls_back(path, data, want):
+    """An entry of ``data`` is not loaded (and deleted): the caller's jit runs,
+    with the kept program's results ``want``."""
+    path.write_bytes(data)
+    _forget(path)
+    n = len(_TRACES)
+    run = _tiny_run()
+    assert run is None and len(_TRACES) == n and not path.exists()
+    _assert_same(jax.jit(_tiny)(*_TINY_ARGS), want)
+
+
+def test_corrupt_kept_program_falls_back_to_the_jit(export_cache):
+    path, good, want = _entry(export_cache)
+    magic = scenario._EXPORT_MAGIC
+
+    @hypothesis.settings(max_examples=40, deadline=None, derandomize=True)
+    @hypothesis.given(
+        st.one_of(
+            st.binary(max_size=300),  # random bytes
+            st.binary(max_size=300).map(lambda b: magic + b),  # a random header
+            st.integers(0, len(good) - 1).map(lambda i: good[:i]),  # truncated
+            st.tuples(st.integers(0, len(good) - 1), st.integers(1, 255)).map(  # one byte changed
+                lambda t: good[: t[0]] + bytes([good[t[0]] ^ t[1]]) + good[t[0] + 1 :]
+            ),
+        )
+    )
+    def check(data):
+        _assert_falls_back(path, data, want)
+
+    check()
+
+
+def _with_tree(good: bytes, old: str, new: str) -> bytes:
+    """``good`` with ``old`` replaced by ``new`` in its tree's JSON, checksummed
+    again (a well-formed entry naming another type)."""
+    m = scenario._EXPORT_MAGIC
+    lengths = scenario._EXPORT_LENGTHS
+    n_tree, n_blob = lengths.unpack(good[len(m) : len(m) + lengths.size])
+    body = good[len(m) + lengths.size + 32 :]
+    tree = body[:n_tree].decode()
+    assert old in tree
+    tree = tree.replace(old, new).encode()
+    body = tree + body[n_tree:]
+    return m + lengths.pack(len(tree), n_blob) + hashlib.sha256(body).digest() + body
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "os:system",
+        "builtins:eval",
+        "subprocess:Popen",
+        "urllib.parse:DefragResult",  # a NamedTuple of two fields, not jaxservo's
+        "jaxservo.sim_arm:ArmRollout.__new__",
+        "jaxservo.scenario:RunConfig",  # a jaxservo dataclass, but no pytree
+        "jaxservo.scenario:os.system",  # reached through a jaxservo module
+        "jaxservo.__main__:Target",
+        "jaxservo.geometry:Rectangle",  # a dataclass as a NamedTuple
+        "jaxservo.geometry:<locals>.Target",
+    ],
+)
+def test_foreign_kept_program_is_not_loaded(export_cache, monkeypatch, name):
+    called = []
+    monkeypatch.setattr(os, "system", lambda *a: called.append(a))
+    with pytest.raises((TypeError, AttributeError)):
+        scenario._jaxservo_type(name, "namedtuple")
+    path, good, want = _entry(export_cache)
+    # The untouched entry written back loads (the edit below is the only change).
+    _forget(path)
+    path.write_bytes(_with_tree(good, '"jaxservo.geometry:Target"', '"jaxservo.geometry:Target"'))
+    assert _tiny_run() is not None
+    _assert_falls_back(path, _with_tree(good, '"jaxservo.geometry:Target"', json.dumps(name)), want)
+    assert not called
