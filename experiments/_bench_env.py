@@ -4,7 +4,8 @@ measured on, and how long its compile took, cold and warm.
 - :func:`environment` -> the ``"environment"`` block every benchmark JSON
   carries: Python, jax, jaxlib, numpy, OpenCV and PoseLib versions (``None``
   when not installed), the platform, the CPU model and SIMD extensions
-  (``/proc/cpuinfo``), the core counts, the machine load (``os.getloadavg()``) at the start and the end
+  (``/proc/cpuinfo``; ``cpu_avx512``: whether it has AVX-512F), the core
+  counts, the machine load (``os.getloadavg()``) at the start and the end
   of the run, the ``XLA_FLAGS`` in effect and the date (UTC). Call it once at the start and
   once at the end with the start's block: ``env = environment()`` ... ``env =
   environment(started=env)``.
@@ -116,6 +117,7 @@ def environment(started: dict | None = None) -> dict[str, Any]:
         "machine": platform.machine(),
         "cpu_model": cpu_model(),
         "cpu_simd": cpu_simd(),
+        "cpu_avx512": "avx512f" in cpu_simd(),
         "cpu_count": os.cpu_count(),
         "cpus_available": available,
         "load_avg": {"start": _load(), "end": None},

@@ -12,7 +12,8 @@ Cases (``--cases``, comma-separated):
   train)``, after ``tune_runner.setup(cfg)``;
 - ``tune_grad_forward``: the same gradient in forward mode (``gradient: forward``).
 
-Each case runs twice in a new Python process: cold with ``JAXSERVO_JAX_CACHE``
+Each case runs twice in a new Python process (experiments/bench_latency.py's
+worker, which this benchmark shares): cold with ``JAXSERVO_JAX_CACHE``
 set to a new empty folder, then warm on that folder. The worker listens to
 JAX's monitoring events (``/jax/core/compile/jaxpr_trace_duration``,
 ``.../jaxpr_to_mlir_module_duration``, ``.../backend_compile_duration``,
@@ -38,19 +39,12 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FLAG = "--xla_cpu_use_fusion_emitters=false"
-EVENTS = {
-    "/jax/core/compile/jaxpr_trace_duration": "trace_s",
-    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
-    "/jax/core/compile/backend_compile_duration": "xla_s",
-}
 CASES = {
     "run": "jaxservo run (built-in default config: the paper's arm experiment)",
     "tune_grad": "one tuning gradient, configs/tune.yaml (reverse mode, per-frame remat)",
@@ -58,76 +52,23 @@ CASES = {
 }
 
 
-def _case_run(out: str) -> None:
-    from jaxservo import cli
-
-    rc = cli.main(["run", "--out", out])
-    if rc != 0:
-        raise RuntimeError(f"jaxservo run exited {rc}")
-
-
-def _case_tune(out: str, gradient: str) -> None:
-    import dataclasses
-
-    import jax
-
-    from jaxservo import config
-    from jaxservo.runtime import configure_jax
-    from jaxservo.tune import TuneConfig, initial_params
-    from jaxservo.tune_runner import compiled, host_array, setup
-
-    configure_jax()
-    cfg = config.load(TuneConfig, ROOT / "configs" / "tune.yaml")
-    cfg = dataclasses.replace(cfg, gradient=gradient)
-    sc, train, _ = setup(cfg)
-    jax.block_until_ready(compiled(cfg).grad(sc, host_array(initial_params(cfg)), train))
-
-
-def worker(case: str, out: str) -> dict:
-    t0 = time.perf_counter()
-    from jax import monitoring
-
-    sums = {v: 0.0 for v in EVENTS.values()}
-    counts = {"compiles": 0, "cache_hits": 0}
-    largest: list[tuple[str, float]] = []
-
-    def on_duration(event: str, duration: float, **kw) -> None:
-        key = EVENTS.get(event)
-        if key is None:
-            return
-        sums[key] += duration
-        if key == "xla_s":
-            counts["compiles"] += 1
-            if duration > 0.5:
-                largest.append((str(kw.get("fun_name", "?")), duration))
-
-    def on_event(event: str, **kw) -> None:
-        if event == "/jax/compilation_cache/cache_hits":
-            counts["cache_hits"] += 1
-
-    monitoring.register_event_duration_secs_listener(on_duration)
-    monitoring.register_event_listener(on_event)
-    if case == "run":
-        _case_run(out)
-    else:
-        _case_tune(out, "forward" if case == "tune_grad_forward" else "reverse")
-    wall = time.perf_counter() - t0
-    return {
-        **{k: round(v, 3) for k, v in sums.items()},
-        "total_s": round(sum(sums.values()), 3),
-        **counts,
-        "wall_s": round(wall, 3),
-        "largest": [[n, round(d, 3)] for n, d in sorted(largest, key=lambda x: -x[1])[:6]],
-    }
-
-
 def _spawn(case: str, cache: str, out: str) -> dict:
-    env = dict(os.environ, JAXSERVO_JAX_CACHE=cache)
-    cmd = [sys.executable, __file__, "--worker", case, "--worker-out", out]
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if res.returncode != 0:
-        raise RuntimeError(f"{case} failed (exit {res.returncode}):\n{res.stderr[-3000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    """One fresh worker process of experiments/bench_latency.py (its compile-event
+    listeners and its in-process tuning cases), in this benchmark's schema."""
+    from bench_latency import spawn
+
+    res = spawn(["run", "--out", out] if case == "run" else [f":{case}"], cache)
+    if res["exit"] != 0:
+        raise RuntimeError(f"{case} failed (exit {res['exit']}):\n{res.get('output_tail', '')}")
+    times = {k: res[k] for k in ("trace_s", "lower_s", "xla_s")}
+    return {
+        **times,
+        "total_s": round(sum(times.values()), 3),
+        "compiles": res["compiles"],
+        "cache_hits": res["cache_hits"],
+        "wall_s": res["process_s"],
+        "largest": res["largest"],
+    }
 
 
 def _fmt(d: dict) -> str:
@@ -141,12 +82,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default="run,tune_grad,tune_grad_forward")
     ap.add_argument("--out", default="results/bench_compile.json")
-    ap.add_argument("--worker", choices=sorted(CASES), help=argparse.SUPPRESS)
-    ap.add_argument("--worker-out", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.worker:
-        print(json.dumps(worker(args.worker, args.worker_out)))
-        return
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     unknown = [c for c in cases if c not in CASES]
     if unknown:

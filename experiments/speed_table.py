@@ -3,8 +3,8 @@
   python experiments/speed_table.py [FILE.json ...] [--readme README.md]
 
 Reads the benchmark results given (default: docs/bench/bench_depth.json,
-bench_face.json, bench_servo.json, bench_rollout.json, bench_compile.json, the
-committed results, in that order;
+bench_face.json, bench_servo.json, bench_rollout.json, bench_compile.json,
+latency.json, the committed results, in that order;
 a missing file is skipped with a note on stderr) and prints one Markdown block:
 per benchmark a table (what, batch, jaxservo's rate, each peer's rate and
 jaxservo's ratio to it, with "ahead" where the ratio is > 1 and "not yet"
@@ -66,6 +66,19 @@ bench_compile (experiments/bench_compile.py)::
       TIMES = {total_s: number, trace_s: number, lower_s: number, xla_s: number,
                compiles?: int, cache_hits?: int, wall_s?: number}
 
+bench_latency (latency.json, experiments/bench_latency.py)::
+
+    what?: str, environment?, repeat?: int,
+    cases: [{case: str, what?: str, expect_exit?: int, source_changed?: bool,
+             cold: RUN, warm: RUN}]
+      RUN = {wall_s: number, trace_s: number, lower_s: number, xla_s: number,
+             exit?: int, compiles?: int, cache_hits?: int, runs?: int,
+             wall_s_min?: number, jax_imported?: bool}
+
+A latency row shows each wall time (the median where ``runs`` > 1, with its
+``wall_s_min``), and the exit status after it where it is not ``expect_exit``
+(default 0).
+
 generic (bench_face.json, written by experiments/bench_face.py, and any other file)::
 
     what: str, unit: str, environment?, compile?,
@@ -101,6 +114,7 @@ DEFAULT_FILES = (
     "docs/bench/bench_servo.json",
     "docs/bench/bench_rollout.json",
     "docs/bench/bench_compile.json",
+    "docs/bench/latency.json",
 )
 START = "<!-- speed-table:start -->"
 END = "<!-- speed-table:end -->"
@@ -249,6 +263,18 @@ class CompileTable:
     machine: str = ""
 
 
+@dataclass
+class LatencyTable:
+    """Command latencies (bench_latency): per case, its name, what, expected exit
+    and cold and warm :data:`RUN` dicts."""
+
+    title: str
+    file: str
+    rows: list[tuple[str, str, int, dict, dict]]
+    notes: list[str] = field(default_factory=list)
+    machine: str = ""
+
+
 # --------------------------------------------------------------------------- format
 
 
@@ -336,6 +362,52 @@ def render_compile_table(t: CompileTable) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+def _wall(run: dict, expect: int) -> str:
+    cell = fmt_s(run["wall_s"])
+    if run.get("runs") is not None and run["runs"] > 1 and run.get("wall_s_min") is not None:
+        cell += f" (min {fmt_s(run['wall_s_min'])})"
+    if run.get("exit") is not None and run["exit"] != expect:
+        cell += f", exit {run['exit']}"
+    return cell
+
+
+def _pair(cold: dict, warm: dict, key: str) -> str:
+    return " / ".join("-" if x.get(key) is None else str(x[key]) for x in (cold, warm))
+
+
+def _phases(run: dict) -> str:
+    return " / ".join(fmt_s(run[k]) for k in ("trace_s", "lower_s", "xla_s"))
+
+
+def render_latency_table(t: LatencyTable) -> str:
+    lines = [f"#### {_esc(t.title)} (`{_esc(t.file)}`)", ""]
+    lines.append(
+        "| case | what | cold wall, s | warm wall, s | programs cold / warm "
+        "| trace / lower / XLA cold, s | trace / lower / XLA warm, s | cache hits cold / warm | JAX imported |"
+    )
+    lines.append("|---|---|--:|--:|--:|--:|--:|--:|---|")
+    for case, what, expect, cold, warm in t.rows:
+        jax_ = cold.get("jax_imported")
+        cells = [
+            _esc(case),
+            _esc(what),
+            _wall(cold, expect),
+            _wall(warm, expect),
+            _pair(cold, warm, "compiles"),
+            _phases(cold),
+            _phases(warm),
+            _pair(cold, warm, "cache_hits"),
+            "-" if jax_ is None else ("yes" if jax_ else "no"),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    for n in t.notes:
+        lines.append(_esc(n) + "  ")
+    if t.machine:
+        lines.append(_esc(t.machine))
+    return "\n".join(lines).rstrip() + "\n"
+
+
 def machine_line(doc: Doc) -> str:
     """The machine a file was measured on. The environment block is diagnostic:
     its fields are shown where they have the documented type, skipped otherwise."""
@@ -359,6 +431,12 @@ def machine_line(doc: Doc) -> str:
         return "Machine: " + ("; ".join(parts) if parts else "not recorded") + " (no environment block)."
     e = ("environment",)
     first = soft(*e, "cpu_model", kind=str) or "CPU model not recorded"
+    avx512 = soft(*e, "cpu_avx512", kind=bool)
+    simd = soft(*e, "cpu_simd", kind=list)
+    if avx512 is None and simd is not None:
+        avx512 = "avx512f" in simd
+    if avx512 is not None:
+        first += " (AVX-512)" if avx512 else " (no AVX-512)"
     cores, avail = soft(*e, "cpu_count", kind=int), soft(*e, "cpus_available", kind=int)
     if cores is not None:
         first += f", {cores} cores"
@@ -583,7 +661,44 @@ def read_compile(doc: Doc) -> CompileTable:
     return CompileTable(title, doc.file, rows, notes, machine_line(doc))
 
 
+def read_latency(doc: Doc) -> LatencyTable:
+    rows, changed = [], []
+    for p in doc.rows("cases"):
+        case = doc.string(*p, "case")
+        what = doc.string(*p, "what", required=False) or ""
+        expect = doc.integer(*p, "expect_exit", required=False)
+        runs = []
+        for k in ("cold", "warm"):
+            doc.obj(*p, k)
+            r = {q: doc.number(*p, k, q) for q in ("wall_s", "trace_s", "lower_s", "xla_s")}
+            for q in ("exit", "compiles", "cache_hits", "runs"):
+                r[q] = doc.integer(*p, k, q, required=False)
+            r["wall_s_min"] = doc.number(*p, k, "wall_s_min", required=False)
+            r["jax_imported"] = doc._get(
+                (*p, k, "jax_imported"), lambda x: isinstance(x, bool), "a boolean", False
+            )
+            runs.append(r)
+        rows.append((case, what, 0 if expect is None else expect, *runs))
+        if doc._get((*p, "source_changed"), lambda x: isinstance(x, bool), "a boolean", False):
+            changed.append(case)
+    repeat = doc.integer("repeat", required=False)
+    notes = [
+        "Cold: a new process on an empty persistent compilation cache; warm: a new process on the cache "
+        "the cold one filled. Wall: from the process's spawn to its exit (the interpreter, the imports and "
+        "the command); programs: those compiled, or loaded from the persistent cache on a hit; trace / "
+        "lower / XLA: seconds summed over them (a hit's load counts as XLA)."
+    ]
+    if repeat is not None and repeat > 1:
+        notes.append(f"Cases run {repeat} times show the median wall time (and the fastest).")
+    if changed:
+        notes.append(f"jaxservo's sources changed during {', '.join(changed)}: cold and warm not comparable.")
+    title = doc.string("what", required=False) or "Command latency"
+    return LatencyTable(title, doc.file, rows, notes, machine_line(doc))
+
+
 READERS = {
+    "bench_latency": read_latency,
+    "latency": read_latency,
     "bench_compile": read_compile,
     "bench_depth": read_depth,
     "bench_servo": read_servo,
@@ -591,7 +706,7 @@ READERS = {
 }
 
 
-def load(path: str) -> Table | CompileTable:
+def load(path: str) -> Table | CompileTable | LatencyTable:
     """The table of one benchmark JSON file (:class:`InputError` if it cannot be read)."""
     try:
         raw = Path(path).read_bytes()
@@ -620,9 +735,8 @@ def render(tables: list[Table]) -> str:
         "Ratios are jaxservo's rate over the peer's, measured on the same machine in the same run: "
         '"ahead" where jaxservo is faster, "not yet" where it is not.\n'
     )
-    return head + "".join(
-        "\n" + (render_compile_table(t) if isinstance(t, CompileTable) else render_table(t)) for t in tables
-    )
+    renderers = {CompileTable: render_compile_table, LatencyTable: render_latency_table}
+    return head + "".join("\n" + renderers.get(type(t), render_table)(t) for t in tables)
 
 
 def replace_block(text: str, block: str, file: str = "README") -> str:

@@ -178,7 +178,54 @@ def compile_doc() -> dict:
     }
 
 
+def latency_doc() -> dict:
+    def run(wall, exit_, compiles, trace, lower, xla, hits, **extra):
+        return {
+            "wall_s": wall,
+            "exit": exit_,
+            "process_s": wall - 0.5,
+            "trace_s": trace,
+            "lower_s": lower,
+            "xla_s": xla,
+            "compiles": compiles,
+            "cache_hits": hits,
+            "jax_imported": True,
+            "largest": [["jit(rollout_batch)", 12.5]],
+            **extra,
+        }
+
+    return {
+        "benchmark": "bench_latency",
+        "what": "Command latency",
+        "repeat": 3,
+        "environment": {**copy.deepcopy(ENV), "cpu_avx512": True},
+        "cases": [
+            {
+                "case": "run",
+                "what": "jaxservo run",
+                "argv": ["run", "--out", "$TMP/run/out-cold-0"],
+                "expect_exit": 0,
+                "cold": run(46.25, 0, 99, 9.125, 2.5, 27.375, 0),
+                "warm": run(15.5, 0, 41, 8.75, 2.25, 1.125, 58),
+            },
+            {
+                "case": "refuse-run",
+                "expect_exit": 2,
+                "source_changed": True,
+                "cold": {
+                    **run(
+                        0.875, 2, 0, 0.0, 0.0, 0.0, 0, runs=3, wall_s_min=0.75, wall_s_all=[0.75, 0.875, 1.0]
+                    ),
+                    "jax_imported": False,
+                },
+                "warm": run(0.625, 1, 0, 0.0, 0.0, 0.0, 0),
+            },
+        ],
+    }
+
+
 DOCS = {
+    "bench_latency": latency_doc,
     "bench_compile": compile_doc,
     "bench_depth": depth_doc,
     "bench_servo": servo_doc,
@@ -234,6 +281,8 @@ REQUIRED = {
     "bench_compile": [("cases",), ("cases", 1, "case")]
     + [("cases", 0, k, q) for k in ("cold", "warm") for q in ("total_s", "trace_s", "lower_s", "xla_s")]
     + [("cases", 1, "cold"), ("cases", 1, "warm")],
+    "bench_latency": [("cases",), ("cases", 0, "case"), ("cases", 1, "cold"), ("cases", 1, "warm")]
+    + [("cases", 0, k, q) for k in ("cold", "warm") for q in ("wall_s", "trace_s", "lower_s", "xla_s")],
     "bench_face": [
         ("what",),
         ("unit",),
@@ -330,6 +379,38 @@ def test_servo_rollout_and_generic_tables(tmp_path):
         "| tune_grad | 60.00 (trace 6.25, lower 0.50, XLA 53.25); 12 compiles, 0 cache hits | 9.00 (trace 8.00, lower 0.50, XLA 0.50) | 70.00 / - |"
         in out
     )
+
+
+def test_latency_table_shows_the_json_numbers(tmp_path):
+    doc = latency_doc()
+    code, out, err = run([write(tmp_path, "latency", doc)])
+    assert code == 0, err
+    rows = [line for line in out.splitlines() if line.startswith(("| run ", "| refuse-run "))]
+    assert rows == [
+        "| run | jaxservo run | 46.25 | 15.50 | 99 / 41 | 9.12 / 2.50 / 27.38 | 8.75 / 2.25 / 1.12 | 0 / 58 | yes |",
+        "| refuse-run |  | 0.88 (min 0.75) | 0.62, exit 1 | 0 / 0 | 0.00 / 0.00 / 0.00 | 0.00 / 0.00 / 0.00"
+        " | 0 / 0 | no |",
+    ]
+    # Cell by cell: each is the JSON's number in the documented format.
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    cold, warm = doc["cases"][0]["cold"], doc["cases"][0]["warm"]
+    assert cells[2] == st_mod.fmt_s(cold["wall_s"]) and cells[3] == st_mod.fmt_s(warm["wall_s"])
+    assert cells[4] == f"{cold['compiles']} / {warm['compiles']}"
+    for cell, r in ((cells[5], cold), (cells[6], warm)):
+        assert [float(x) for x in cell.split(" / ")] == [
+            float(st_mod.fmt_s(r[k])) for k in ("trace_s", "lower_s", "xla_s")
+        ]
+    assert cells[7] == f"{cold['cache_hits']} / {warm['cache_hits']}"
+    assert "Cases run 3 times show the median wall time (and the fastest)." in out
+    assert "sources changed during refuse-run: cold and warm not comparable." in out
+    machine = next(line for line in out.splitlines() if line.startswith("Machine:"))
+    assert machine.startswith("Machine: Test CPU \\| 3 GHz (AVX-512), 2 cores")
+    # The CPU's AVX-512 from its SIMD list where the block has no cpu_avx512.
+    del doc["environment"]["cpu_avx512"]
+    doc["environment"]["cpu_simd"] = ["sse4_2", "avx", "avx2", "fma"]
+    code, out, err = run([write(tmp_path, "latency", doc)])
+    assert code == 0, err
+    assert "Machine: Test CPU \\| 3 GHz (no AVX-512), 2 cores" in out
 
 
 def test_every_number_in_a_table_row_is_from_the_json(tmp_path):
