@@ -44,9 +44,12 @@ def test_readme_commands_are_those_ci_runs():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "pip install -e '.[test]'" in readme and "pip install -q -e '.[test]'" in ci
     assert ".venv/bin/python -m pytest" in readme and ".venv/bin/python -m pytest" in ci
+    # Both tiers: the fast one (the default) and the second (pyproject.toml's tier2 marker).
+    assert ".venv/bin/python -m pytest -m tier2" in readme and ".venv/bin/python -m pytest -m tier2\n" in ci
     assert ".venv/bin/pip install -e . && .venv/bin/jaxservo run\n" in readme
 
 
+@pytest.mark.tier2
 def test_depth_tables_command(tmp_path, capsys):
     out = tmp_path / "dt"
     rc = main(["depth-tables", "--config", str(ROOT / "configs/depth_tables_quick.yaml"), "--out", str(out)])
@@ -121,6 +124,7 @@ def test_default_config_files_equal_built_in_defaults():
     assert cfgmod.load(VisionServoConfig, ROOT / "configs/vision_servo.yaml") == VisionServoConfig()
 
 
+@pytest.mark.tier2
 def test_against_opencv_small():
     """Section 6 of the issue at small size: same poses, jaxservo vs OpenCV."""
     res = compare_with_opencv(CompareConfig(poses=300))["results"]

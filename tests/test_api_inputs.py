@@ -262,6 +262,7 @@ def _label_permutations():
     return out
 
 
+@pytest.mark.tier2
 @pytest.mark.parametrize("method", ["refine", "paper"])
 def test_inconsistent_labels_are_flagged(method):
     """The paper's setting (FLEA3, 2 cm square, 0.15-0.8 m, tilt up to 1 rad,

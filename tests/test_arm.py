@@ -16,6 +16,9 @@ from jaxservo.transforms import so3_exp
 from jaxservo.vision_law import VisionSettings, settling, vision_init, vision_step
 from tests import _arm, _jobs
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 # UR5e DH parameters (Universal Robots): the oracle for the MJCF's kinematics.
 DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
 DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)

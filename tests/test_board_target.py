@@ -44,6 +44,9 @@ from jaxservo.vision import (
     target_poses,
 )
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 BOARD_TOL = 0.35
 WRONG_PX = 20.0
 ROOT = Path(__file__).resolve().parents[1]

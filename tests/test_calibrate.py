@@ -41,6 +41,9 @@ from jaxservo.cli import main
 from jaxservo.distortion import LensConfig
 from jaxservo.scenario import RunConfig, build_scenario
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 BOARD_TOL = 0.15
 FOCAL_TOL = 3.0
 CENTRE_TOL = 4.0

@@ -87,6 +87,7 @@ def test_prior_selects_the_tracked_root():
         np.testing.assert_allclose(rp.z[0], c, rtol=1e-12)
 
 
+@pytest.mark.tier2
 @pytest.mark.parametrize("dtype,tol_median,tol_max", [(jnp.float64, 1e-13, 1e-10), (jnp.float32, 1e-6, 5e-3)])
 def test_face_exact_pixels(dtype, tol_median, tol_max):
     P = random_squares(seed=21, n=400)
@@ -100,6 +101,7 @@ def test_face_exact_pixels(dtype, tol_median, tol_max):
         assert err.max() < tol_max
 
 
+@pytest.mark.tier2
 @pytest.mark.parametrize("depth_range", [(0.24, 0.29), (0.59, 0.64)])
 def test_face_rounded_pixels_match_rounding_prediction(depth_range):
     """docs/model.md section 3: sigma_Z / Z ~ 0.41 Z / (f L) from rounding alone."""
@@ -114,6 +116,7 @@ def test_face_rounded_pixels_match_rounding_prediction(depth_range):
     assert np.all(np.isfinite(np.asarray(r.z)))
 
 
+@pytest.mark.tier2
 def test_two_triplet_difference_rounded_and_exact():
     P = random_squares(seed=23, n=800, depth_range=(0.34, 0.39), max_tilt=0.5)
     uv = project(P)
@@ -160,6 +163,7 @@ def test_bad_triplet_input(case):
     assert bool(jnp.all(jnp.isfinite(g_uv))) and bool(jnp.all(jnp.isfinite(g_d)))
 
 
+@pytest.mark.tier2
 @pytest.mark.parametrize("case", ["nan", "coincident", "behind_camera", "negative_side", "zero_side"])
 def test_bad_face_input(case):
     cam = js.flea3()
@@ -203,6 +207,7 @@ def test_non_finite_prior_still_picks_a_good_root(prior):
     assert np.any(np.all(np.isclose(good, np.asarray(r.z), rtol=1e-12), axis=1))
 
 
+@pytest.mark.tier2
 def test_float32_in_stays_float32_under_x64():
     """Python-float sides and float64 distances do not promote a float32 problem."""
     cam = js.flea3(jnp.float32)
@@ -273,6 +278,7 @@ def _check_grad(f, x, h, *, reverse=False):
         np.testing.assert_allclose(jr, jf, atol=1e-12 * scale)
 
 
+@pytest.mark.tier2
 def test_triplet_gradients():
     cam = js.flea3()
     P, d = _table("III")
@@ -288,6 +294,7 @@ def test_triplet_gradients():
     _check_grad(of_intrinsics, jnp.stack([cam.fx, cam.fy, cam.cx, cam.cy]), 1e-3)
 
 
+@pytest.mark.tier2
 @pytest.mark.parametrize(
     "rounded,seed",
     [pytest.param(False, 31, marks=pytest.mark.slow), (True, 32)],  # the default run keeps one (test time)
@@ -311,6 +318,7 @@ def test_face_gradients(rounded, seed):
     _check_grad(of_focal, jnp.array([cam.fx]), 1e-5)
 
 
+@pytest.mark.tier2
 def test_face_refinement_is_stationary():
     """With rounded pixels the least-squares face problem keeps a residual, and in
     the narrow valleys of nearly fronto-parallel views a fixed budget of steps
@@ -379,6 +387,7 @@ def _six_distance_oracle(z0, m, d):
     return z, 0.5 * np.sum(residuals(z) ** 2), np.abs(gradient_and_hessian(z)[0]).max()
 
 
+@pytest.mark.tier2
 def test_face_refinement_matches_least_squares_oracle():
     """refine_face and an independent minimizer (scipy's Levenberg-Marquardt, then
     NumPy Newton steps) of the same six-distance cost, from the same start (the
@@ -419,6 +428,7 @@ _P_BATCH = random_squares(seed=41, n=64)
 _UV_BATCH = np.round(project(_P_BATCH))
 
 
+@pytest.mark.tier2
 @settings(max_examples=2, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
 @given(shape=st.lists(st.integers(1, 3), min_size=0, max_size=2), offset=st.integers(0, 40))
 def test_batch_shapes(shape, offset):
@@ -438,6 +448,7 @@ def test_batch_shapes(shape, offset):
     np.testing.assert_array_equal(np.asarray(r.valid).reshape(-1), flat.valid)
 
 
+@pytest.mark.tier2
 def test_largest_shipped_batch_runs():
     """The benchmark's largest batch (1e6 triplets) compiles and runs, without hanging."""
     P = random_squares(seed=42, n=1000)

@@ -361,6 +361,7 @@ def test_pinhole_is_the_program_without_distortion(dtype):
 # Depth and the vision law on a distorted camera.
 
 
+@pytest.mark.tier2
 def test_depth_from_face_on_a_distorted_image():
     P = random_squares(11, 12)[:8]
     cam = _camera(LENSES["strong"])

@@ -142,6 +142,7 @@ def _swaps(value) -> list:
     return ["abc", 3, [1, 2], True]  # a mapping
 
 
+@pytest.mark.tier2
 @pytest.mark.parametrize("name", SHIPPED)
 def test_every_shipped_config_passes_its_check(name, tmp_path):
     """The uncorrupted files are the baseline of the corruptions: each one is a
@@ -227,6 +228,7 @@ def corruptions(draw):
 _TALLY: dict[str, int] = {"generated": 0, "rejected": 0, "accepted": 0, "must_reject": 0}
 
 
+@pytest.mark.tier2
 @settings(
     max_examples=CORRUPTIONS,
     deadline=None,
@@ -268,6 +270,7 @@ def test_corrupted_shipped_configs_fail_safe(case):
         assert _tree(tmp) == before
 
 
+@pytest.mark.tier2
 def test_corruption_tally():
     """Runs after the property (file order): what it tried, for the record."""
     if _TALLY["generated"]:
@@ -393,6 +396,7 @@ PROMISED = {
 }
 
 
+@pytest.mark.tier2
 @settings(max_examples=3, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     job=st.sampled_from(["depth-tables", "run"]),
@@ -477,6 +481,7 @@ def test_merge_of_a_folder_that_is_not_a_study(tmp_path):
         assert rc == 2 and len(stderr.strip().splitlines()) == 1 and "study" in stderr, stderr
 
 
+@pytest.mark.tier2
 def test_a_failed_run_leaves_no_folder_and_the_corrected_one_runs(tmp_path):
     """A job that fails before its first result removes its claim, so a
     corrected config is not refused as another job's."""
@@ -533,6 +538,7 @@ def test_non_finite_json_is_told_apart():
 # --------------------------------------------------------------------------- Ctrl-C
 
 
+@pytest.mark.tier2
 def test_ctrl_c_in_process(tmp_path):
     out = tmp_path / "o"
 
@@ -562,6 +568,7 @@ _AS_FROM_A_TERMINAL = [
 ]
 
 
+@pytest.mark.tier2
 def test_ctrl_c_from_the_terminal(tmp_path):
     """SIGINT to a real ``jaxservo depth-tables`` process mid-job: exit 130, one
     final line, no traceback, no folder left."""
@@ -613,6 +620,7 @@ def _fake_chunks(cfg, sc, conds, chunks, devices=None):
     return out
 
 
+@pytest.mark.tier2
 def test_ctrl_c_in_a_study_keeps_its_chunks_and_resumes(tmp_path):
     """Ctrl-C after the first chunk: exit 130, the chunk and the claim stay, a
     half-written chunk is removed on resume, and the same command finishes the
@@ -675,6 +683,7 @@ with mock.patch("jaxservo.paper.run_depth_tables", job):
 """
 
 
+@pytest.mark.tier2
 def test_ctrl_c_in_a_gc_callback_is_not_lost(tmp_path):
     """Python swallows a KeyboardInterrupt raised in a garbage-collection callback
     (printing "Exception ignored"); the command re-raises it and stops. Run in a

@@ -222,6 +222,7 @@ def test_refined_corners_under_blur_and_noise(views):
     assert np.median(ref) < NOISY_MEDIAN_TOL, np.median(ref)
 
 
+@pytest.mark.tier2
 def test_depth_from_refined_corners(views):
     name, vs = views
     cfg = FiducialConfig(dictionary=name)

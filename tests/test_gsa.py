@@ -34,6 +34,9 @@ from jaxservo.study_runner import chunk_path, design_indices, n_chunks, run_stud
 from tests import _jobs
 from tests.test_study_figures import _check_design_report
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # --------------------------------------------------------------------------- Ishigami

@@ -109,6 +109,7 @@ def _pinv_batch(rng, n, dtype):
     return A.astype(dtype), rng.normal(size=(n, 8)).astype(dtype), kind
 
 
+@pytest.mark.tier2
 @pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-11), (np.float32, 2e-4)])
 def test_pinv_solve_equals_thresholded_svd(dtype, tol):
     """The QR fast path of the default pseudo-inverse gives the thresholded SVD's
@@ -133,6 +134,7 @@ def test_pinv_solve_equals_thresholded_svd(dtype, tol):
         np.testing.assert_allclose(x_fast[ok], ref, atol=1e-10 * np.abs(ref).max())
 
 
+@pytest.mark.tier2
 def test_pinv_solve_derivatives():
     """Forward and reverse derivatives of the fast solve (custom JVP, constant
     rank) equal jacfwd through the Jacobi SVD, full rank and rank-deficient,
@@ -161,6 +163,7 @@ def test_pinv_solve_derivatives():
     np.testing.assert_allclose(jv[full], fd[full], rtol=1e-5, atol=1e-7 * float(jnp.max(jnp.abs(jv))))
 
 
+@pytest.mark.tier2
 def test_servo_loop_has_no_lapack_call():
     """The IBVS step lowers to plain arithmetic: jaxlib's batched LAPACK kernels
     deadlocked when two host devices called them at once (``gesdd`` in the old
@@ -175,6 +178,7 @@ def test_servo_loop_has_no_lapack_call():
     assert "lapack" not in text.lower() and "custom_call" not in text
 
 
+@pytest.mark.tier2
 def test_pinv_normal_equations_match_svd_on_full_rank():
     rng = np.random.default_rng(4)
     L, e = jnp.asarray(rng.normal(size=(8, 6))), jnp.asarray(rng.normal(size=8))
@@ -289,6 +293,7 @@ def _episode_fields(**kw):
     )
 
 
+@pytest.mark.tier2
 def test_continuity_term_starts_from_zero():
     L = jnp.asarray(np.random.default_rng(2).normal(size=(8, 6)))
     e = jnp.asarray(np.random.default_rng(3).normal(size=8)) * 0.01
@@ -361,6 +366,7 @@ def test_small_displacement_decays_at_the_gain_rate():
     np.testing.assert_allclose(ratio, np.exp(-2 * gain * DT), rtol=2e-3)
 
 
+@pytest.mark.tier2
 def test_estimated_depth_without_noise_matches_true_depth_and_rounding_is_bounded():
     eps = [_episode("true"), _episode("current"), _episode("current", rounding=True), _episode("paper")]
     r = _run(eps, steps=1500)
@@ -407,6 +413,7 @@ def test_rotation_by_pi_about_the_optical_axis(rule):
     np.testing.assert_allclose(v, expect, atol=1e-10)  # rank-deficient for "mean": roundoff ~1e-11
 
 
+@pytest.mark.tier2
 def test_batch_over_rules_gains_and_noise():
     """One compiled rollout, vmapped over depth rules, gains and noise levels."""
     eps = [
@@ -430,6 +437,7 @@ def test_batch_over_rules_gains_and_noise():
             np.testing.assert_array_equal(np.asarray(r.history.v_c[i, k:]), 0.0)
 
 
+@pytest.mark.tier2
 def test_visp_settings_one_step():
     """One ViSP-style iteration by hand: measure, v = -lam pinv(L) e, saturate,
     wMc <- wMc exp(v dt)."""
@@ -451,6 +459,7 @@ def test_visp_settings_one_step():
     np.testing.assert_allclose(r.history.R_w_c[1], ep.R_w_c @ R, atol=1e-12)
 
 
+@pytest.mark.tier2
 def test_cuboid_face_target():
     """Servo on the +z face of a cuboid: the same loop, vertices off the object origin."""
     cub = js.Cuboid(0.03, 0.02, 0.05)
@@ -478,6 +487,7 @@ def test_cuboid_face_target():
     np.testing.assert_allclose(r.history.z_est[0], r.history.z_true[0], rtol=1e-7)
 
 
+@pytest.mark.tier2
 def test_largest_shipped_batch_runs():
     """Batch 4096 (the benchmark's largest) with the default SVD pseudo-inverse:
     batched LAPACK calls were seen to hang at this size elsewhere."""
@@ -493,6 +503,7 @@ def test_largest_shipped_batch_runs():
     assert bool(jnp.all(r.history.feature_error[:, -1] < r.history.feature_error[:, 0]))
 
 
+@pytest.mark.tier2
 def test_continuity_term_in_the_rollout_starts_from_zero_under_noise():
     ep = _episode("current", rounding=True, noise=0.5)._replace(mu=jnp.asarray(4.0))
     r = rollout(CAM, FACE, ep, jax.random.PRNGKey(3), steps=3, settings=_settings(threshold=1e-10))
@@ -506,6 +517,7 @@ def _twice_the_gain(gain, settings, mu):
     return ibvs.ibvs_controller(doubled, rcond=settings.rcond, v_max=settings.v_max, w_max=settings.w_max)
 
 
+@pytest.mark.tier2
 def test_settings_controller_hook_replaces_the_law():
     """ServoSettings.controller builds the law from the episode's gain: the IBVS law
     at twice the gain runs exactly as the default law with the gain doubled."""
@@ -518,6 +530,7 @@ def test_settings_controller_hook_replaces_the_law():
     assert np.abs(np.asarray(custom.history.t_w_c - plain.history.t_w_c)).max() > 1e-4
 
 
+@pytest.mark.tier2
 def test_continuity_rate_is_a_per_episode_value():
     """``mu`` is traced: one compiled rollout takes a batch of rates (and other
     values later) without recompiling; each starts at zero twist, and a faster
@@ -549,6 +562,7 @@ def _svd_law(gain, settings, mu):
     return ibvs.Controller(lambda L_hat, e: ibvs.ControllerState(jnp.zeros((), e.dtype), e[:6]), step)
 
 
+@pytest.mark.tier2
 def test_default_pseudo_inverse_gives_the_svd_trajectories():
     """The default law (QR where full rank is certified, the SVD elsewhere) and
     the law on the SVD alone give the same trajectories over 200 steps of 25 Hz

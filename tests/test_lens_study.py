@@ -26,6 +26,9 @@ from jaxservo.study import CONDITION_COLUMNS, StudyConfig, condition_arrays, con
 from jaxservo.study_runner import run_study
 from jaxservo.transforms import world_to_camera
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 #: Relative depth error (rms over the episode) a controller told the true lens
 #: may add over the pinhole's on the same poses.
 DEPTH_SAME = 1e-6

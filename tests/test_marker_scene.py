@@ -63,6 +63,9 @@ from jaxservo.vision import (
     target_poses,
 )
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 MARKER_TOL = 0.1
 MARKER_TOL_SS1 = 0.35
 SAME_AS_SQUARE = 0.01

@@ -97,6 +97,7 @@ def test_exact_pixels_give_exact_depths(solve64):
     assert np.asarray(res.residual).max() < 1e-12
 
 
+@pytest.mark.tier2
 def test_noisy_pixels_match_opencvs_refined_pose(solve64):
     rng = np.random.default_rng(1)
     poses = _poses(64, seed=2)
@@ -108,6 +109,7 @@ def test_noisy_pixels_match_opencvs_refined_pose(solve64):
     assert res.iterations.tolist() == [PLANE_ITERATIONS] * len(poses)
 
 
+@pytest.mark.tier2
 def test_float32_keeps_its_dtype_and_accuracy():
     cam32 = js.flea3(jnp.float32)
     poses = _poses(8, seed=3)
@@ -119,6 +121,7 @@ def test_float32_keeps_its_dtype_and_accuracy():
     assert np.abs(np.asarray(res.z, np.float64) / z_true - 1).max() < EXACT_TOL_32
 
 
+@pytest.mark.tier2
 def test_through_a_lens():
     """Pixels of a distorted camera are undistorted first: exact depths again."""
     cam = dataclasses.replace(CAM, distortion=LensConfig(k1=-0.3, k2=0.12, p1=0.001, p2=-0.0005).distortion())
@@ -128,6 +131,7 @@ def test_through_a_lens():
     assert np.abs(np.asarray(res.z) / (P_O @ R.T + t)[:, 2] - 1).max() < 1e-9
 
 
+@pytest.mark.tier2
 def test_gradient_matches_finite_differences():
     """The implicit-function gradient at the optimum (noisy pixels: a non-zero
     residual) against Richardson-extrapolated central differences of the solved
@@ -159,6 +163,7 @@ def test_gradient_matches_finite_differences():
     assert np.abs(np.asarray(J_fx) - fd).max() < GRAD_TOL * np.abs(fd).max()
 
 
+@pytest.mark.tier2
 def test_visible_mask_drops_points(solve64):
     """A marker missing: the other 12 points give OpenCV's pose of those 12, and
     the hidden marker's depths are the model's in that pose."""
@@ -195,6 +200,7 @@ _BAD = st.sampled_from(
 )
 
 
+@pytest.mark.tier2
 @settings(max_examples=24, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
 @given(kind=_BAD, index=st.integers(0, N - 1), seed=st.integers(0, 2**16))
 def test_bad_input_is_invalid_and_finite(solve_bad, kind, index, seed):

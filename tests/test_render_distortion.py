@@ -40,6 +40,9 @@ from jaxservo.camera import project
 from jaxservo.distortion import Distortion
 from jaxservo.vision import VisionDepthConfig, target_poses
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 ZERO_LENS_GREY = 1
 ZERO_LENS_FRACTION = 1e-4
 ZERO_LENS_UV = 0.02

@@ -32,6 +32,7 @@ monitoring.register_event_duration_secs_listener(
 )
 
 
+@pytest.mark.tier2
 def test_jaxservo_run_converges_and_writes_its_outputs(tmp_path, capsys):
     out = tmp_path / "run"
     n0 = len(COMPILES)

@@ -20,6 +20,9 @@ from jaxservo.study import METRIC_DOCS, StudyConfig
 from jaxservo.study_runner import StudyError, chunk_path, merge, n_chunks, run_study
 from tests import _jobs
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 ROOT = Path(__file__).resolve().parents[1]
 #: The study's background jobs (tests/_jobs.py) besides the killed one.
 OTHER_JOBS = ("study-arm", "study-dev2", "study-dist")

@@ -36,6 +36,9 @@ from jaxservo.tune_runner import Compiled, TuneError, compiled, run_tune, setup,
 from tests import _jobs
 from tests._tune_configs import CAMERA, LOOP, with_fixed_poses
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 #: Relative agreement the issue asks of the gradient and central differences (float64).
 FD_RTOL = 1e-3
 #: Reverse and forward mode compute the same derivative: agreement to rounding.

@@ -37,6 +37,9 @@ from jaxservo.camera import project
 from jaxservo.scenario import GainConfig, RunConfig, build_scenario
 from jaxservo.vision import VisionDepthConfig, VisionServoConfig, run_vision_depth, target_poses
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 SYNTH_TOL = 0.05
 SYNTH_NOISE_TOL = 0.1
 RENDER_TOL = 0.5

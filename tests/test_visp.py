@@ -11,6 +11,9 @@ import scipy.linalg
 
 import jaxservo as js
 
+#: The second tier (pyproject.toml): see the README's test commands.
+pytestmark = pytest.mark.tier2
+
 #: vpHomogeneousMatrix(tx, ty, tz, tux, tuy, tuz): a translation [m] and a
 #: rotation vector theta u [rad].
 CDMO = ((0.0, 0.0, 0.75), (0.0, 0.0, 0.0))
