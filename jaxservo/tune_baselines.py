@@ -18,8 +18,8 @@ one batched forward call of the rollout, and told its losses.
 
 from __future__ import annotations
 
+import io
 import math
-import pickle
 import warnings
 from collections.abc import Callable
 
@@ -54,9 +54,24 @@ def cma_popsize(cfg: TuneConfig) -> int:
     return p if p is not None else 4 + int(3 * math.log(len(initial_params(cfg))))
 
 
+def _state_bytes(thetas: list[np.ndarray], losses: list[np.ndarray]) -> bytes:
+    """The CMA-ES search as NPZ bytes: every generation's candidates (G, lambda, P)
+    and losses (G, lambda), nothing else (no pickle: a folder handed over runs no
+    code; the optimizer is rebuilt by replaying them, :func:`run_cma`)."""
+    buf = io.BytesIO()
+    np.savez(buf, thetas=np.asarray(thetas, np.float64), losses=np.asarray(losses, np.float64))
+    return buf.getvalue()
+
+
+def _load_state(state: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """``(thetas (G, lambda, P), losses (G, lambda))`` of :func:`_state_bytes`."""
+    with np.load(io.BytesIO(state), allow_pickle=False) as z:
+        return z["thetas"], z["losses"]
+
+
 def cma_generations_done(state: bytes) -> int:
-    """Generations told in a pickled CMA-ES search (:func:`run_cma`'s ``state``)."""
-    return len(pickle.loads(state)[1])
+    """Generations told in a saved CMA-ES search (:func:`run_cma`'s ``state``)."""
+    return len(_load_state(state)[1])
 
 
 def run_cma(
@@ -73,10 +88,13 @@ def run_cma(
     ``budget_episodes`` pays at ``popsize * episodes`` forward episodes each (at
     least one). Each generation is one ``evaluate`` call of ``popsize`` points.
 
-    After each generation ``on_generation(state, g)`` gets the pickled search
-    (``state``: the optimizer and every candidate so far) and the generation
-    just told; ``run_cma(..., state=state)`` goes on from it (a stopped run
-    resumes with the same sequence of candidates).
+    After each generation ``on_generation(state, g)`` gets the saved search
+    (``state``: NPZ bytes of every candidate and loss so far) and the generation
+    just told; ``run_cma(..., state=state)`` goes on from it: the optimizer is
+    rebuilt from its seed and told the saved generations again (cma is
+    deterministic given its seed and losses; a replayed ``ask`` that differs from
+    the saved candidates is a ``ValueError``), so a stopped run resumes with the
+    same sequence of candidates.
 
     Returns ``thetas`` (N, P) and ``losses`` (N,) of every candidate in order,
     ``generation`` (N,), ``popsize``, ``generations`` and the warnings cma gave
@@ -100,20 +118,27 @@ def run_cma(
     }
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if state is None:
-            es = cma.CMAEvolutionStrategy(initial_params(cfg), cfg.baselines.cma_sigma0, opts)
-            thetas, losses, gen = [], [], []
-        else:
-            es, thetas, losses, gen = pickle.loads(state)
-        for g in range(len(thetas), gens):
-            X = np.asarray(es.ask(), np.float64)
-            f = np.asarray(evaluate(X), np.float64)
+        es = cma.CMAEvolutionStrategy(initial_params(cfg), cfg.baselines.cma_sigma0, opts)
+        thetas, losses, gen = [], [], []
+
+        def tell(X: np.ndarray, f: np.ndarray, g: int) -> None:
             thetas.append(X)
             losses.append(f)
-            gen += [g] * len(X)
+            gen.extend([g] * len(X))
             es.tell(list(X), [float(v) if np.isfinite(v) else _PENALTY for v in f])
+
+        for g, (X_saved, f_saved) in enumerate(zip(*_load_state(state), strict=True) if state else ()):
+            X = np.asarray(es.ask(), np.float64)
+            if X.shape != X_saved.shape or not np.array_equal(X, X_saved):
+                raise ValueError(
+                    f"the saved CMA-ES search does not replay at generation {g} (another config?)"
+                )
+            tell(X_saved, f_saved, g)
+        for g in range(len(thetas), gens):
+            X = np.asarray(es.ask(), np.float64)
+            tell(X, np.asarray(evaluate(X), np.float64), g)
             if on_generation is not None:
-                on_generation(pickle.dumps((es, thetas, losses, gen)), g)
+                on_generation(_state_bytes(thetas, losses), g)
     thetas, losses, gen = thetas[:gens], losses[:gens], gen[: gens * lam]
     return {
         "thetas": np.concatenate(thetas),

@@ -13,7 +13,8 @@ Layout of a tuning folder::
     grid.csv           the grid search: theta, gains and loss of every grid point
     random_search.csv  the random search's points, as grid.csv
     cma.csv            CMA-ES's candidates, generation by generation
-    cma_state.pkl      the CMA-ES search after its last finished generation (pickled)
+    cma_state.npz      the CMA-ES search after its last finished generation (its candidates
+                       and losses, replayed on resume; no pickle)
     tuned.yaml         the scenario with the tuned gains (``jaxservo run --config``)
     evaluation.csv / evaluation.txt   every method's best gains on held-out scenarios,
                        then each method's train loss, held-out loss and cost
@@ -443,14 +444,19 @@ def cma_search(
 ) -> dict:
     """CMA-ES (:func:`jaxservo.tune_baselines.run_cma`) on the training batch, one
     compiled forward call per generation; each generation's candidates are
-    appended to ``cma.csv`` and the search saved to ``cma_state.pkl`` as it ends,
+    appended to ``cma.csv`` and the search saved to ``cma_state.npz`` as it ends,
     so a stopped run goes on from the last finished generation."""
     from jaxservo.tune_baselines import cma_generations_done, cma_popsize, run_cma
 
     lam = cma_popsize(cfg)
-    state_path = out / "cma_state.pkl"
+    state_path = out / "cma_state.npz"
     state = state_path.read_bytes() if state_path.exists() else None
-    done = cma_generations_done(state) if state is not None else 0
+    try:
+        done = cma_generations_done(state) if state is not None else 0
+    except (OSError, ValueError, KeyError) as e:  # not an NPZ of run_cma's arrays
+        raise TuneError(
+            f"{state_path}: not a saved CMA-ES search ({e}); remove it to restart CMA-ES"
+        ) from None
     rows: list[dict] = _read_csv(out / "cma.csv")[: done * lam]
     if progress:
         io.announce(f"CMA-ES: population {lam}, one compiled forward call per generation")
@@ -467,7 +473,10 @@ def cma_search(
         with atomic_open(state_path, "wb") as f:
             f.write(state_bytes)
 
-    res = run_cma(cfg, evaluate, budget_episodes, cfg.train_episodes, state=state, on_generation=saved)
+    try:
+        res = run_cma(cfg, evaluate, budget_episodes, cfg.train_episodes, state=state, on_generation=saved)
+    except ValueError as e:  # the saved generations do not replay
+        raise TuneError(f"{state_path}: {e}; remove it to restart CMA-ES") from None
     rows = rows[: len(res["generation"])]
     for r, g in zip(rows, res["generation"], strict=True):
         r["generation"] = int(g)

@@ -166,6 +166,20 @@ def test_baselines_search_the_box_with_exact_budgets():
     short = run_cma(cfg, evaluate, 16 * 11 * 3, 16, state=states[4][1])
     assert short["generations"] == 3 and short["thetas"].shape == (33, 13)
     np.testing.assert_array_equal(short["thetas"], res["thetas"][:33])
+    # The state is plain arrays (no pickle is ever loaded), and one that does not
+    # replay (a candidate changed) is refused, not followed.
+    import io
+    import pickle
+
+    z = dict(np.load(io.BytesIO(states[4][1]), allow_pickle=False))
+    assert sorted(z) == ["losses", "thetas"] and z["thetas"].shape == (5, 11, 13)
+    z["thetas"][2, 0, 0] += 1e-9
+    buf = io.BytesIO()
+    np.savez(buf, **z)
+    with pytest.raises(ValueError, match="does not replay at generation 2"):
+        run_cma(cfg, evaluate, 16 * 11 * 12 + 5, 16, state=buf.getvalue())
+    with pytest.raises(ValueError, match="allow_pickle"):
+        cma_generations_done(pickle.dumps({"thetas": 1}))
 
 
 def test_gradient_matches_finite_differences_and_forward_mode(cam):
@@ -632,7 +646,7 @@ def test_cma_search_resumes_from_its_last_generation(tmp_path, cam):
         cma_search(cfg, sc, batch, part, budget, progress=False, fns=stopping)
     import pandas as pd
 
-    assert len(pd.read_csv(part / "cma.csv")) == 27 and (part / "cma_state.pkl").exists()
+    assert len(pd.read_csv(part / "cma.csv")) == 27 and (part / "cma_state.npz").exists()
     counting = fns._replace(grid=_StopAfter(fns.grid, 10**6))
     resumed = cma_search(cfg, sc, batch, part, budget, progress=False, fns=counting)
     assert counting.grid.calls == 3  # generations 3, 4, 5 only
