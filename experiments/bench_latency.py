@@ -430,33 +430,35 @@ def cases() -> list[Case]:
     what = "jaxservo depth-tables --config configs/depth_tables_quick.yaml"
     simple("depth_tables", what, "depth-tables", ("--config", quick))
     simple("compare_opencv", "jaxservo compare-opencv (built-in default: 10,000 poses)", "compare-opencv")
-    out.append(
-        Case(
-            "vision_depth",
-            "vision_depth",
-            "jaxservo vision depth (built-in default, 20 poses per range)",
-            lambda w, p, i: [
-                *_cmd("vision depth"),
-                "--config",
-                _write(w, "vision_depth.yaml", VISION_DEPTH_YAML),
-                "--out",
-                _out(w, p, i),
-            ],
+
+    def with_yaml(name, what, command, text):
+        """A command on a config this script writes (``name.yaml`` in the work folder)."""
+        out.append(
+            Case(
+                name,
+                name,
+                what,
+                lambda w, p, i: [
+                    *_cmd(command),
+                    "--config",
+                    _write(w, f"{name}.yaml", text),
+                    "--out",
+                    _out(w, p, i),
+                ],
+            )
         )
+
+    with_yaml(
+        "vision_depth",
+        "jaxservo vision depth (built-in default, 20 poses per range)",
+        "vision depth",
+        VISION_DEPTH_YAML,
     )
-    out.append(
-        Case(
-            "vision_servo",
-            "vision_servo",
-            "jaxservo vision servo (built-in default, a 5 s episode, no video)",
-            lambda w, p, i: [
-                *_cmd("vision servo"),
-                "--config",
-                _write(w, "vision_servo.yaml", VISION_SERVO_YAML),
-                "--out",
-                _out(w, p, i),
-            ],
-        )
+    with_yaml(
+        "vision_servo",
+        "jaxservo vision servo (built-in default, a 5 s episode, no video)",
+        "vision servo",
+        VISION_SERVO_YAML,
     )
     simple("calibrate", "jaxservo calibrate (built-in default)", "calibrate")
     return out

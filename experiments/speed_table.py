@@ -321,6 +321,16 @@ def _compile(row: Row) -> str:
     return f"{cold} / {warm}"
 
 
+def _with_footer(lines: list[str], t) -> str:
+    """A table's lines, then its notes and machine line (every renderer's end)."""
+    lines.append("")
+    for n in t.notes:
+        lines.append(_esc(n) + "  ")
+    if t.machine:
+        lines.append(_esc(t.machine))
+    return "\n".join(lines).rstrip() + "\n"
+
+
 def render_table(t: Table) -> str:
     head = ["what", "batch", f"jaxservo {t.unit}", *[f"vs {p}" for p in t.peers], "compile cold / warm (s)"]
     lines = [f"#### {_esc(t.title)} (`{_esc(t.file)}`)", ""]
@@ -329,12 +339,7 @@ def render_table(t: Table) -> str:
     for r in t.rows:
         cells = [_esc(r.what), str(r.batch), fmt_rate(r.rate), *[_cell(r.cells.get(p)) for p in t.peers]]
         lines.append("| " + " | ".join(cells + [_compile(r)]) + " |")
-    lines.append("")
-    for n in t.notes:
-        lines.append(_esc(n) + "  ")
-    if t.machine:
-        lines.append(_esc(t.machine))
-    return "\n".join(lines).rstrip() + "\n"
+    return _with_footer(lines, t)
 
 
 def _times(t: dict) -> str:
@@ -354,12 +359,7 @@ def render_compile_table(t: CompileTable) -> str:
     for what, cold, warm in t.rows:
         wall = " / ".join("-" if x.get("wall_s") is None else fmt_s(x["wall_s"]) for x in (cold, warm))
         lines.append(f"| {_esc(what)} | {_esc(_times(cold))} | {_esc(_times(warm))} | {wall} |")
-    lines.append("")
-    for n in t.notes:
-        lines.append(_esc(n) + "  ")
-    if t.machine:
-        lines.append(_esc(t.machine))
-    return "\n".join(lines).rstrip() + "\n"
+    return _with_footer(lines, t)
 
 
 def _wall(run: dict, expect: int) -> str:
@@ -400,12 +400,7 @@ def render_latency_table(t: LatencyTable) -> str:
             "-" if jax_ is None else ("yes" if jax_ else "no"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    lines.append("")
-    for n in t.notes:
-        lines.append(_esc(n) + "  ")
-    if t.machine:
-        lines.append(_esc(t.machine))
-    return "\n".join(lines).rstrip() + "\n"
+    return _with_footer(lines, t)
 
 
 def machine_line(doc: Doc) -> str:
