@@ -156,11 +156,6 @@ def setup_program():
     return jax.jit(_setup, static_argnames=("target", "rounding"))
 
 
-#: :func:`jaxservo.solve_ik` jitted on its own (one pose); :func:`build_scenario`
-#: solves both of its poses inside :func:`setup_program`.
-solve_ik_compiled = jax.jit(solve_ik, static_argnames=("iterations", "tol"))
-
-
 @functools.partial(jax.jit, static_argnames=("frames", "settings"))
 def rollout_batch(
     arm: Arm, target: Target, episodes: ArmEpisode, keys: jax.Array, *, frames: int, settings: ArmSettings

@@ -122,20 +122,19 @@ def test_camera_jacobian_matches_finite_differences_and_mj_jac(sc):
 
 
 def test_ik_reaches_poses_and_reports_failure(sc):
-    from jaxservo.scenario import solve_ik_compiled  # the compiled IK every scenario uses
-
+    solve_ik = jax.jit(A.solve_ik, static_argnames=("iterations", "tol"))  # one pose
     arm = sc.arm
     rng = np.random.default_rng(2)
     fk = jax.jit(lambda q: A.camera_pose_at(arm, q))
     for dq in rng.uniform(-0.3, 0.3, (3, 6)):
         R, t = fk(sc.q_star + jnp.asarray(dq))
-        q, ok, err = solve_ik_compiled(arm, R, t, sc.q_star)
+        q, ok, err = solve_ik(arm, R, t, sc.q_star)
         assert bool(ok) and float(err) < 1e-9
         R2, t2 = fk(q)
         np.testing.assert_allclose(np.asarray(t2), np.asarray(t), atol=1e-10)
         np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-10)
     # Out of reach (2 m away): not ok, finite.
-    q, ok, err = solve_ik_compiled(arm, R, t + jnp.asarray([2.0, 0.0, 0.0]), sc.q_star)
+    q, ok, err = solve_ik(arm, R, t + jnp.asarray([2.0, 0.0, 0.0]), sc.q_star)
     assert not bool(ok) and np.all(np.isfinite(np.asarray(q)))
 
 
