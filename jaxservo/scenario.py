@@ -365,6 +365,15 @@ def _same_key_data(seed: int, n: int) -> np.ndarray:
     return np.repeat(data[None], n, axis=0)
 
 
+@functools.cache
+def _sources_digest() -> bytes:
+    """sha256 of this package's sources (read once per process)."""
+    h = hashlib.sha256()
+    for src in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(src.name.encode() + src.read_bytes())
+    return h.digest()
+
+
 def _export_path(kind: str, parts: tuple) -> Path | None:
     """Where :func:`_exported_program` keeps a traced program: in the persistent
     compilation cache's folder (None when none is configured), named by a hash of
@@ -377,8 +386,7 @@ def _export_path(kind: str, parts: tuple) -> Path | None:
     import mujoco
 
     h = hashlib.sha256(_EXPORT_MAGIC)
-    for src in sorted(Path(__file__).parent.rglob("*.py")):
-        h.update(src.name.encode() + src.read_bytes())
+    h.update(_sources_digest())
     opts = sorted((k, repr(v)) for k, v in jax.config.values.items() if "cache" not in k and "log" not in k)
     h.update(repr((jax.__version__, jaxlib.__version__, mujoco.__version__, opts)).encode())
     for part in parts:
