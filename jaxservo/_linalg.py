@@ -12,6 +12,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from jaxservo._scan import tie
+
 Array = jax.Array
 
 
@@ -127,7 +129,8 @@ def svd_small(A: Array, *, sweeps: int | None = None) -> tuple[Array, Array, Arr
             V = V.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
         return (U, V), None
 
-    (W, V), _ = jax.lax.scan(rotate, (A, jnp.eye(n, dtype=dtype)), None, length=sweeps)
+    V0 = tie(jnp.eye(n, dtype=dtype), A)  # batched with A under vmap (jaxservo._scan)
+    (W, V), _ = jax.lax.scan(rotate, (A, V0), None, length=sweeps)
     s2 = jnp.sum(W * W, axis=0)
     pos = s2 > 0
     s = jnp.sqrt(jnp.where(pos, s2, 1.0))

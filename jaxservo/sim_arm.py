@@ -29,13 +29,13 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from jaxservo._checks import check_face_points, check_positive_int, check_shape
+from jaxservo._scan import tie
 from jaxservo.arm import (
     Arm,
     camera_jacobian,
     camera_pose,
     flange_pose,
     joint_velocity,
-    kinematics,
     make_data,
     mjx_scope,
 )
@@ -55,7 +55,7 @@ from jaxservo.vision_law import (
     history_doc,
     measure,
     settling,
-    vision_init,
+    vision_start,
     vision_step,
 )
 
@@ -177,23 +177,34 @@ class ArmRollout(NamedTuple):
     saturation: Array  # () fraction of physics steps with a torque-saturated joint
 
 
-def physics_step(arm: Arm, d: mjx.Data, qd_ref: Array, gains: PIGains, pi: PIState):
-    """One physics step under the PI law. Returns ``(d, pi, tau, excess)``: the
-    applied torques and the command beyond the torque limits (nv,) [N m].
-
-    MJX stages in MuJoCo's order: position and velocity (``mj_step1``), the
-    control from the current ``qfrc_bias``, then actuation, acceleration,
-    constraints (only with joint limits enabled) and Euler (``mj_step2``).
-    """
+def position_velocity(arm: Arm, d: mjx.Data) -> mjx.Data:
+    """MJX's position and velocity stages at ``d.qpos``, ``d.qvel`` (``mj_step1``):
+    site poses, the camera Jacobian's quantities and ``qfrc_bias``."""
     m = arm.mjx
     with mjx_scope():
-        d = mjx.fwd_velocity(m, mjx.fwd_position(m, d))
+        return mjx.fwd_velocity(m, mjx.fwd_position(m, d))
+
+
+def control_step(arm: Arm, d: mjx.Data, qd_ref: Array, gains: PIGains, pi: PIState):
+    """The rest of a physics step after :func:`position_velocity`: the PI law's
+    torques from the current ``qfrc_bias``, then actuation, acceleration,
+    constraints (only with joint limits enabled) and Euler (``mj_step2``).
+    Returns ``(d, pi, tau, excess)``: the applied torques and the command beyond
+    the torque limits (nv,) [N m]."""
+    m = arm.mjx
     tau, pi, excess = pi_torque(gains, pi, qd_ref, d.qvel, d.qfrc_bias, arm.tau_max, arm.dt)
     with mjx_scope():
         d = mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d.replace(ctrl=tau)))
         d = mjx.solve(m, d) if arm.constrained else d.replace(qacc=d.qacc_smooth)
         d = mjx.euler(m, d)
     return d, pi, tau, excess
+
+
+def physics_step(arm: Arm, d: mjx.Data, qd_ref: Array, gains: PIGains, pi: PIState):
+    """One physics step under the PI law: :func:`position_velocity` then
+    :func:`control_step` (MuJoCo's order: ``mj_step1``, the control, ``mj_step2``).
+    Returns ``(d, pi, tau, excess)``."""
+    return control_step(arm, position_velocity(arm, d), qd_ref, gains, pi)
 
 
 def arm_measure(arm: Arm, p_w: Array, episode: ArmEpisode, d: mjx.Data, key: Array) -> Measurement:
@@ -261,13 +272,18 @@ def rollout(
     frame_dt = n * arm.dt
     p_w = Pose(episode.R_w_o, episode.t_w_o) @ target.p_o
     keys = jax.random.split(key, frames)
-    d0 = kinematics(arm, make_data(arm).replace(qpos=episode.q0))
+    # The loop keeps ``d`` after its position and velocity stages: each physics
+    # step is control_step then position_velocity at the new state (MuJoCo's
+    # order, the boundary moved), so a frame starts with fresh site poses and
+    # Jacobian quantities and needs no kinematics of its own.
+    d0 = position_velocity(arm, make_data(arm).replace(qpos=episode.q0))
     m0 = arm_measure(arm, p_w, episode, d0, keys[0])
-    vs0 = vision_init(episode, settings.vision, m0.uv, m0.z_true)
+    vs0 = vision_start(episode, settings.vision, m0.uv, m0.z_true)  # frame 0 runs the law's init
     pi0 = pi_init(arm.nv, episode.q0.dtype)
 
     def physics(qd_ref, c: _Physics) -> _Physics:
-        d, pi, tau, excess = physics_step(arm, c.d, qd_ref, episode.pi, c.pi)
+        d, pi, tau, excess = control_step(arm, c.d, qd_ref, episode.pi, c.pi)
+        d = position_velocity(arm, d)
         return _Physics(
             d=d,
             pi=pi,
@@ -280,7 +296,6 @@ def rollout(
     def frame(carry, xs):
         d, pi, vs, flags = carry
         k, i = xs
-        d = kinematics(arm, d)
         m = arm_measure(arm, p_w, episode, d, k)
         J_c = camera_jacobian(arm, d, episode.R_f_c_model, episode.t_f_c_model)
         qd_ref, w, out, vs = arm_vision_step(episode, settings, vs, m.uv, m.z_true, J_c, frame_dt)
@@ -290,6 +305,7 @@ def rollout(
         v_ee = jnp.concatenate([jacp.T @ d.qvel, jacr.T @ d.qvel])
         zeros = jnp.zeros_like(episode.q0)
         inner = _Physics(d, pi, zeros, jnp.zeros((), jnp.int32), jnp.zeros((), zeros.dtype), flags[1])
+        inner = tie(inner, d.qpos)  # batched from the start under vmap (jaxservo._scan)
         step = lambda c, _: (physics(qd_ref, c), None)  # qd_ref is held for the frame
         c, _ = jax.lax.scan(step, inner, None, length=n)
         rec = ArmHistory(
@@ -313,7 +329,11 @@ def rollout(
     no = jnp.zeros((), bool)
     flags0 = (no, no, no, jnp.zeros((), jnp.int32))
     body = jax.checkpoint(frame, prevent_cse=False) if settings.remat else frame
-    (_, _, _, flags), hist = jax.lax.scan(body, (d0, pi0, vs0, flags0), (keys, jnp.arange(frames)))
+    # Batched from the start under vmap (jaxservo._scan), but ``started``: the
+    # same for every episode, it keeps the law's first-frame init a branch.
+    d0, pi0, tied, flags0 = tie((d0, pi0, vs0, flags0), episode, key)
+    carry0 = (d0, pi0, tied._replace(started=vs0.started), flags0)
+    (_, _, _, flags), hist = jax.lax.scan(body, carry0, (keys, jnp.arange(frames)))
     st = settling(hist.pixel_error, settings.vision.settle_px, frame_dt, settings.vision.settle_dwell_s)
     return ArmRollout(
         history=hist,

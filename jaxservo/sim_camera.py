@@ -18,6 +18,7 @@ import numpy as np
 
 from jaxservo import vision_law as vl
 from jaxservo._checks import check_face_points, check_positive_int
+from jaxservo._scan import tie
 from jaxservo.camera import Camera, project
 from jaxservo.geometry import Rectangle, Target
 from jaxservo.ibvs import Gain, constant_gain
@@ -196,7 +197,7 @@ def rollout(
     # that with the continuity term the first twist is exactly zero.
     T0 = Pose(episode.R_w_c, episode.t_w_c)
     m0 = vl.measure(camera, p_w, T0, episode, keys[0])
-    state0 = vl.vision_init(episode, law, m0.uv, m0.z_true)
+    state0 = vl.vision_start(episode, law, m0.uv, m0.z_true)  # step 0 runs the law's init
 
     def body(carry, xs):
         T_w_c, state = carry
@@ -212,7 +213,11 @@ def rollout(
         return (T_w_c @ Pose.exp(applied(out.v_c) * dt), state), rec
 
     step = jax.checkpoint(body, prevent_cse=False) if settings.remat else body
-    (_, state), hist = jax.lax.scan(step, (T0, state0), (keys, jnp.arange(steps)))
+    # Batched from the start under vmap (jaxservo._scan), but ``started``: the
+    # same for every episode, it keeps the law's first-step init a branch.
+    T0, tied = tie((T0, state0), episode, key)
+    carry0 = (T0, tied._replace(started=state0.started))
+    (_, state), hist = jax.lax.scan(step, carry0, (keys, jnp.arange(steps)))
     first = jnp.where(state.done, jnp.sum(hist.active.astype(jnp.int32)), steps)
     st = vl.settling(hist.pixel_error, law.settle_px, dt, law.settle_dwell_s)
     return Rollout(

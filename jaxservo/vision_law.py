@@ -238,6 +238,7 @@ class VisionState(NamedTuple):
     z_held: Array  # (n,) its true depths [m]
     L_first: Array  # (2n, 6) the first frame's L(s, Z) (the ``constant`` form)
     done: Array  # () bool, the feature error fell below the threshold
+    started: Array  # () bool, the first frame was seen (False: ``L_first`` and ``ctrl`` are placeholders); the same for every episode of a batch
 
 
 class LawOutput(NamedTuple):
@@ -339,9 +340,10 @@ def _model(episode) -> tuple[Camera, Array, Array]:
     return cam, normalize(cam, episode.uv_star), z_const
 
 
-def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: Array | None):
+def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: Array, first: Array):
     """``(e (2n,), L_hat (2n, 6), L(s, Z) (2n, 6), z_est (n,), valid)`` of an image
-    of ``n`` points under the controller's model."""
+    of ``n`` points under the controller's model; on the ``first`` frame the
+    ``constant`` form's ``L_first`` is this frame's ``L(s, Z)``."""
     cam, xy_star, z_const = _model(episode)
     est = target_depths(cam, uv, episode.face_model, settings.depth_method)
     # Materialize the depths once: fused into their consumers (every entry of
@@ -350,17 +352,38 @@ def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: A
     xy = normalize(cam, uv)
     Z = depths_of(episode.depth_source, z_true=z_true, z_est=z_est, z_const=z_const)
     L_now = interaction_estimate("current", xy, xy_star, Z, episode.z_star)
+    L_first = jnp.where(first, L_now, L_first)
     L_hat = interaction_estimate(episode.interaction, xy, xy_star, Z, episode.z_star, L_first)
     return feature_error(cam, uv, episode.uv_star), L_hat, L_now, z_est, valid
+
+
+def vision_start(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:
+    """The law's state before its first frame, computing nothing: the first
+    :func:`vision_step` sets ``L_first`` and the controller's state from its own
+    image (what :func:`vision_init` computes), so a rollout runs the law once per
+    frame and traces and compiles it once. ``uv0`` (n, 2), ``z0`` (n,): the
+    first frame's image and true depths (held for the one-frame latency)."""
+    n2 = 2 * uv0.shape[0]
+    L, e = jnp.zeros((n2, 6), uv0.dtype), jnp.zeros((n2,), uv0.dtype)
+    init = make_controller(episode.gain, settings, episode.mu).init
+    ctrl = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(init, L, e))
+    no = jnp.zeros((), bool)
+    return VisionState(ctrl=ctrl, uv_held=uv0, z_held=z0, L_first=L, done=no, started=no)
 
 
 def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:
     """The law's state from the first frame's image ``uv0`` (n, 2) and true depths
     ``z0`` (n,): the controller starts from it (so that with the continuity term
-    the first twist is exactly zero), and the ``constant`` form keeps its ``L``."""
-    e, L_hat, L0, _, _ = _law(episode, settings, uv0, z0, None)
+    the first twist is exactly zero), and the ``constant`` form keeps its ``L``.
+    The simulators start from :func:`vision_start` instead (the same first step,
+    one law per frame)."""
+    L = jnp.zeros((2 * uv0.shape[0], 6), uv0.dtype)
+    e, L_hat, L0, _, _ = _law(episode, settings, uv0, z0, L, jnp.ones((), bool))
     ctrl = make_controller(episode.gain, settings, episode.mu)
-    return VisionState(ctrl=ctrl.init(L_hat, e), uv_held=uv0, z_held=z0, L_first=L0, done=jnp.zeros((), bool))
+    yes = jnp.ones((), bool)
+    return VisionState(
+        ctrl=ctrl.init(L_hat, e), uv_held=uv0, z_held=z0, L_first=L0, done=jnp.zeros((), bool), started=yes
+    )
 
 
 def vision_step(
@@ -369,18 +392,27 @@ def vision_step(
     """One frame of the law from this frame's image ``uv`` (n, 2) and its true depths
     ``z_true`` (n,); ``dt`` [s] is the frame period. With ``episode.latency`` the
     controller acts on the previous frame's image. The twist is zero once the
-    squared feature error of this frame's image falls below ``settings.threshold``."""
+    squared feature error of this frame's image falls below ``settings.threshold``.
+    From a :func:`vision_start` state, this first frame initializes the
+    controller (``init``) from its ``L_hat`` and ``e`` before its ``step``."""
     latency = jnp.zeros((), bool) if episode.latency is None else episode.latency
     uv_used = jnp.where(latency, state.uv_held, uv)
     z_used = jnp.where(latency, state.z_held, z_true)
     e_now = feature_error(episode.camera_model, uv, episode.uv_star)
     err = jnp.sum(e_now * e_now)
     done = state.done | (err < settings.threshold)
-    e, L_hat, _, z_est, valid = _law(episode, settings, uv_used, z_used, state.L_first)
-    v_c, ctrl = make_controller(episode.gain, settings, episode.mu).step(L_hat, e, state.ctrl, dt)
+    first = ~state.started
+    e, L_hat, L_now, z_est, valid = _law(episode, settings, uv_used, z_used, state.L_first, first)
+    law = make_controller(episode.gain, settings, episode.mu)
+    # A branch, not a select: with ``started`` unbatched (the simulators keep it
+    # so) the controller's init runs on the first frame only.
+    ctrl = jax.lax.cond(first, lambda: law.init(L_hat, e), lambda: state.ctrl)
+    v_c, ctrl = law.step(L_hat, e, ctrl, dt)
     v_c = jnp.where(done, jnp.zeros_like(v_c), v_c)
     out = LawOutput(v_c=v_c, feature_error=err, z_est=z_est, z_true=z_used, z_valid=valid)
-    return out, VisionState(ctrl=ctrl, uv_held=uv, z_held=z_true, L_first=state.L_first, done=done)
+    L_first = jnp.where(first, L_now, state.L_first)
+    yes = jnp.ones((), bool)
+    return out, VisionState(ctrl=ctrl, uv_held=uv, z_held=z_true, L_first=L_first, done=done, started=yes)
 
 
 def episode_fields(fields: tuple[str, ...], args: tuple, kw: dict) -> dict:
