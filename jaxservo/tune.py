@@ -395,8 +395,21 @@ def loss_and_grad(
         return t.loss, t
 
     if cfg.gradient == "reverse":
-        per = jax.value_and_grad(one, has_aux=True)
-        ((_, terms), grads) = jax.vmap(per, in_axes=(None, 0, 0))(theta, batch.episodes, batch.keys)
+        # The gradient of the batch's summed loss with respect to one copy of
+        # theta per episode: row i is episode i's own gradient (no term mixes
+        # episodes), and vmap runs inside the differentiation, so the rollout's
+        # scans are batched once (on the forward trace, jaxservo._scan.tie)
+        # instead of each derived scan (linearized, transposed) being batched
+        # afterwards. Tracing configs/tune.yaml's gradient (AMD EPYC, 2 cores):
+        # 30.4 s with vmap outside value_and_grad, 25.1 s inside, 18.2 s with
+        # the carries' tangents nonzero from the start (tie's other branch).
+        thetas = jnp.broadcast_to(theta, batch.keys.shape[:1] + jnp.shape(theta))
+
+        def total(ths):
+            terms = jax.vmap(lambda th, ep, k: one(th, ep, k)[1])(ths, batch.episodes, batch.keys)
+            return jnp.sum(terms.loss), terms
+
+        (_, terms), grads = jax.value_and_grad(total, has_aux=True)(thetas)
     else:
         per = jax.jacfwd(one, has_aux=True)
         grads, terms = jax.vmap(per, in_axes=(None, 0, 0))(theta, batch.episodes, batch.keys)
