@@ -64,6 +64,9 @@ class _Job:
     run: Callable[[Any, Path, argparse.Namespace], dict]
     dtype: Callable[[Any], str] = lambda cfg: "float64"
     preflight: Callable[[Any], None] = lambda cfg: None
+    # True: ``out`` already holds this config's finished result, whose derived
+    # checks passed when it ran (the preflight is skipped: a re-merge is fast).
+    finished: Callable[[Any, Path], bool] = lambda cfg, out: False
     resumable: bool = False
     default_out: Callable[[Any], str] | None = None  # None: NAME-TIMESTAMP
 
@@ -204,6 +207,12 @@ def _nested_scenario_reachable(cfg) -> None:
     _scenario_reachable(cfg.scenario, "scenario.")
 
 
+def _study_finished(cfg, out: Path) -> bool:
+    from jaxservo.study_folder import finished
+
+    return finished(cfg, out)
+
+
 def _resumable(name: str, config: type, run) -> _Job:
     """A job over ``config.scenario`` that resumes in ``results/NAME-<cfg.name>``."""
     return _Job(
@@ -233,7 +242,7 @@ def _jobs() -> dict[str, _Job]:
         "run": _Job("run", RunConfig, _run_arm, dtype=own_dtype, preflight=_scenario_reachable),
         "depth-tables": _Job("depth-tables", DepthTablesConfig, _depth_tables, dtype=own_dtype),
         "compare-opencv": _Job("compare-opencv", CompareConfig, _compare, dtype=own_dtype),
-        "study": _resumable("study", StudyConfig, _study),
+        "study": dataclasses.replace(_resumable("study", StudyConfig, _study), finished=_study_finished),
         "tune": _resumable("tune", TuneConfig, _tune),
         "vision-depth": _Job("vision-depth", VisionDepthConfig, _vision),
         "vision-servo": _Job(
@@ -309,7 +318,8 @@ def _drive(job: _Job, args) -> int:
     configure_jax(job.dtype(cfg), _host_devices(args))
     pid = _distributed(args)
     try:
-        job.preflight(cfg)
+        if not job.finished(cfg, out):
+            job.preflight(cfg)
     except cfgmod.ConfigError as e:
         raise e.at(source) from None
     if args.check:

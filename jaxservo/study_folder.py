@@ -3,6 +3,7 @@ runner is :mod:`jaxservo.study_runner`."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from jaxservo import config as cfgmod
@@ -12,6 +13,27 @@ from jaxservo.study_config import StudyConfig
 
 class StudyError(RuntimeError):
     """A study folder cannot be used as asked (another study's, or incomplete)."""
+
+
+def chunk_path(out: Path, k: int) -> Path:
+    """The file of chunk ``k`` in the study folder ``out``."""
+    return Path(out) / "chunks" / f"chunk-{k:06d}.parquet"
+
+
+def n_chunks(cfg: StudyConfig) -> int:
+    """The number of chunks of ``cfg`` (``chunk_size`` episodes each, the last one shorter)."""
+    return math.ceil(cfg.n_episodes / cfg.chunk_size)
+
+
+def finished(cfg: StudyConfig, out: str | Path) -> bool:
+    """``out`` holds this very config's study with every chunk written (what a
+    re-run only merges again: the config's derived checks passed when it ran)."""
+    try:
+        saved = load_study(out)
+    except (StudyError, cfgmod.ConfigError, OSError):
+        return False
+    same = cfgmod.to_dict(saved) == cfgmod.to_dict(cfg)
+    return same and all(chunk_path(Path(out), k).is_file() for k in range(n_chunks(cfg)))
 
 
 def load_study(out: str | Path) -> StudyConfig:

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -61,22 +60,16 @@ from jaxservo.study import (
     design_rows,
     episode_metrics,
 )
-from jaxservo.study_folder import (  # load_study: re-exported, its old home
+from jaxservo.study_folder import (  # load_study, chunk_path, n_chunks: re-exported, their old home
     StudyError,
+    chunk_path,
     load_study,  # noqa: F401
+    n_chunks,
 )
 
 
 class FinishError(StudyError):
     """The finishing step failed after the table was written (see :func:`finish`)."""
-
-
-def chunk_path(out: Path, k: int) -> Path:
-    return Path(out) / "chunks" / f"chunk-{k:06d}.parquet"
-
-
-def n_chunks(cfg: StudyConfig) -> int:
-    return math.ceil(cfg.n_episodes / cfg.chunk_size)
 
 
 @functools.lru_cache(maxsize=8)

@@ -61,11 +61,13 @@ import numpy as np
 
 from jaxservo import config as cfgmod
 from jaxservo import io
+from jaxservo._export import KeptJit, kept_program
 from jaxservo.io import atomic_open, atomic_write_text, write_json, write_yaml
 from jaxservo.scenario import build_scenario
 from jaxservo.tune import (
     LossFn,
     LossTerms,
+    Scenarios,
     TuneConfig,
     batch_terms,
     grid_points,
@@ -110,7 +112,11 @@ def compiled(cfg: TuneConfig, loss_fn: LossFn | None = None) -> Compiled:
     user-supplied ``loss_fn``, :data:`jaxservo.tune.LossFn`), shared by every
     call with an equal config and the same function (so a test, a notebook and
     the runner compile once)."""
-    grad = jax.jit(lambda sc, th, batch: loss_and_grad(cfg, sc, th, batch, loss_fn))
+    grad = lambda sc, th, batch: loss_and_grad(cfg, sc, th, batch, loss_fn)  # noqa: E731
+    if loss_fn is None:  # kept traced (a user's loss function is code the key cannot name)
+        grad = KeptJit("tune-grad", grad, (_static_key(cfg),))
+    else:
+        grad = jax.jit(grad)
     terms = jax.jit(lambda sc, th, batch: batch_terms(cfg, sc, th, batch, loss_fn))
     grid = jax.jit(
         jax.vmap(lambda sc, th, batch: batch_terms(cfg, sc, th, batch, loss_fn), in_axes=(None, 0, None))
@@ -124,9 +130,25 @@ def setup(cfg: TuneConfig):
         sc = build_scenario(cfg.scenario)
     except cfgmod.ConfigError as e:
         raise e.under("scenario.") from None
-    train = jax.jit(scenarios, static_argnums=(0, 2, 3))(cfg, sc, 0, cfg.train_episodes)
-    heldout = jax.jit(scenarios, static_argnums=(0, 2, 3))(cfg, sc, 1, cfg.heldout_episodes)
-    return sc, train, heldout
+    return sc, _scenarios(cfg, sc, 0, cfg.train_episodes), _scenarios(cfg, sc, 1, cfg.heldout_episodes)
+
+
+def _static_key(cfg: TuneConfig) -> str:
+    """The config as the kept programs' static key (every field: any may shape them)."""
+    return json.dumps(cfgmod.to_dict(cfg), sort_keys=True)
+
+
+def _scenarios(cfg: TuneConfig, sc, split: int, n: int) -> Scenarios:
+    """:func:`jaxservo.tune.scenarios` compiled through a kept traced program
+    (:func:`jaxservo._export.kept_program`; the keys cross it as key data)."""
+
+    def fun(s):
+        b = scenarios(cfg, s, split, n)
+        return b._replace(keys=jax.random.key_data(b.keys))
+
+    run = kept_program("tune-scenarios", fun, (sc,), (_static_key(cfg), split, n))
+    b = run() if run is not None else jax.jit(fun)(sc)
+    return b._replace(keys=jax.random.wrap_key_data(b.keys))
 
 
 def _check_folder(cfg: TuneConfig, out: Path, *, claim: bool) -> None:

@@ -15,8 +15,8 @@ import pytest
 import yaml
 from jax import monitoring
 
+from jaxservo import _export
 from jaxservo import config as cfgmod
-from jaxservo import scenario
 from jaxservo.cli import main
 from jaxservo.geometry import Rectangle, Target
 from jaxservo.scenario import RunConfig, build_scenario
@@ -112,7 +112,7 @@ def test_legacy_depth_rule_maps_to_its_pair(tmp_path, rule):
     assert old == RunConfig(interaction=form, depth_source=source) and old.depth_rule is None
 
 
-# The traced programs kept in the cache folder (scenario._exported_program):
+# The traced programs kept in the cache folder (jaxservo._export.kept_program):
 # checked on a tiny function (the rollout's compile is long).
 
 
@@ -132,7 +132,7 @@ _TINY_ARGS = (
 
 def _tiny_run():
     """``_tiny`` through its kept program, or None (the caller's jit)."""
-    return scenario._exported_program("tiny", _tiny, _TINY_ARGS, ("test",))
+    return _export.kept_program("tiny", _tiny, _TINY_ARGS, ("test",))
 
 
 def _assert_same(a, b):
@@ -152,13 +152,13 @@ def export_cache(tmp_path):
         yield tmp_path / "jaxservo_export"
     finally:
         jax.config.update("jax_compilation_cache_dir", old)
-        for p in [p for p in scenario._EXPORTED if tmp_path in p.parents]:
-            del scenario._EXPORTED[p]
+        for p in [p for p in _export._KEPT if tmp_path in p.parents]:
+            del _export._KEPT[p]
 
 
 def _forget(path):
     """As a new process: nothing compiled or traced in this one."""
-    scenario._EXPORTED.pop(path, None)
+    _export._KEPT.pop(path, None)
     jax.clear_caches()
 
 
@@ -168,13 +168,38 @@ def test_kept_program_loads_with_the_jits_results(export_cache):
     run = _tiny_run()  # traced, lowered, written
     assert run is not None and len(_TRACES) == n + 1
     (path,) = export_cache.glob("tiny-*.jxe")
-    assert path.read_bytes().startswith(scenario._EXPORT_MAGIC)
+    assert path.read_bytes().startswith(_export._EXPORT_MAGIC)
     _assert_same(run(), want)
     _forget(path)
     run = _tiny_run()  # loaded: not traced again
     assert run is not None and len(_TRACES) == n + 1
     _assert_same(run(), want)
     assert _tiny_run() is not None and len(_TRACES) == n + 1  # this process's compiled one
+
+
+def test_kept_program_takes_new_arguments_of_its_shapes(export_cache):
+    """A kept program runs on other values of the same tree and shapes (what a
+    tuning loop does with each new theta), PRNG keys included; other shapes
+    raise, naming the program."""
+    run = _tiny_run()
+    other = (
+        np.float64(-2.0),
+        Target(np.ones((4, 3)), Rectangle(np.float64(0.05), np.float64(0.01))),
+        {"a": np.linspace(-1.0, 0.0, 5)},
+    )
+    _assert_same(run(*other), jax.jit(_tiny)(*other))
+    with pytest.raises(ValueError, match="tiny"):
+        run(np.float64(1.0), _TINY_ARGS[1], {"a": np.zeros(6)})
+
+    def noisy(k, x):
+        return x + jax.random.normal(k, x.shape)
+
+    args = (jax.random.key(3), np.zeros(4))
+    kept = _export.kept_program("keyed", noisy, args, ())
+    assert kept is not None
+    for seed in (3, 4):
+        a = (jax.random.key(seed), np.zeros(4))
+        np.testing.assert_array_equal(np.asarray(kept(*a)), np.asarray(jax.jit(noisy)(*a)))
 
 
 def _entry(export_cache):
@@ -197,7 +222,7 @@ def _assert_falls_back(path, data, want):
 
 def test_corrupt_kept_program_falls_back_to_the_jit(export_cache):
     path, good, want = _entry(export_cache)
-    magic = scenario._EXPORT_MAGIC
+    magic = _export._EXPORT_MAGIC
 
     @hypothesis.settings(max_examples=40, deadline=None, derandomize=True)
     @hypothesis.given(
@@ -219,8 +244,8 @@ def test_corrupt_kept_program_falls_back_to_the_jit(export_cache):
 def _with_tree(good: bytes, old: str, new: str) -> bytes:
     """``good`` with ``old`` replaced by ``new`` in its tree's JSON, checksummed
     again (a well-formed entry naming another type)."""
-    m = scenario._EXPORT_MAGIC
-    lengths = scenario._EXPORT_LENGTHS
+    m = _export._EXPORT_MAGIC
+    lengths = _export._EXPORT_LENGTHS
     n_tree, n_blob = lengths.unpack(good[len(m) : len(m) + lengths.size])
     body = good[len(m) + lengths.size + 32 :]
     tree = body[:n_tree].decode()
@@ -249,7 +274,7 @@ def test_foreign_kept_program_is_not_loaded(export_cache, monkeypatch, name):
     called = []
     monkeypatch.setattr(os, "system", lambda *a: called.append(a))
     with pytest.raises((TypeError, AttributeError)):
-        scenario._jaxservo_type(name, "namedtuple")
+        _export._jaxservo_type(name, "namedtuple")
     path, good, want = _entry(export_cache)
     # The untouched entry written back loads (the edit below is the only change).
     _forget(path)

@@ -1,0 +1,313 @@
+"""Traced programs kept next to the persistent compilation cache (private).
+
+A warm process should not trace again what an earlier one traced for the same
+static settings: :func:`kept_program` compiles a function through a
+``jax.export`` of it kept in ``<cache>/jaxservo_export/`` (StableHLO, the
+output tree as a restricted JSON), and XLA's executable comes from the
+persistent compilation cache. ``jaxservo run``'s setup and rollout and the
+tuning gradient go through it (docs/scale.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import importlib
+import json
+import os
+import struct
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+@functools.cache
+def _sources_digest() -> bytes:
+    """sha256 of this package's sources (read once per process)."""
+    h = hashlib.sha256()
+    for src in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(src.name.encode() + src.read_bytes())
+    return h.digest()
+
+
+def _export_path(kind: str, parts: tuple) -> Path | None:
+    """Where :func:`kept_program` keeps a traced program: in the persistent
+    compilation cache's folder (None when none is configured), named by a hash of
+    ``parts`` (their reprs), this package's sources, the entry format, the
+    versions of JAX, jaxlib and MuJoCo and the JAX options that change tracing."""
+    root = jax.config.jax_compilation_cache_dir
+    if not root:
+        return None
+    import jaxlib
+    import mujoco
+
+    h = hashlib.sha256(_EXPORT_MAGIC)
+    h.update(_sources_digest())
+    opts = sorted((k, repr(v)) for k, v in jax.config.values.items() if "cache" not in k and "log" not in k)
+    h.update(repr((jax.__version__, jaxlib.__version__, mujoco.__version__, opts)).encode())
+    for part in parts:
+        h.update(part if isinstance(part, bytes) else repr(part).encode())
+    return Path(root).expanduser() / "jaxservo_export" / f"{kind}-{h.hexdigest()[:32]}.jxe"
+
+
+#: The first bytes of an entry of :func:`kept_program` (its format's version).
+_EXPORT_MAGIC = b"jaxservo-export 2\n"
+#: After the magic: the lengths of the tree's JSON and of the serialized program.
+_EXPORT_LENGTHS = struct.Struct("<QQ")
+
+
+def _type_name(t: type) -> str:
+    return f"{t.__module__}:{t.__qualname__}"
+
+
+def _is_namedtuple(t: type) -> bool:
+    return issubclass(t, tuple) and hasattr(t, "_fields")
+
+
+def _meta_json(x):
+    """A custom node's static data as JSON: scalars and tuples of them only."""
+    if x is None or (type(x) in (bool, int, float, str)):
+        return x
+    if type(x) is tuple:
+        return [_meta_json(y) for y in x]
+    raise TypeError(f"not a JSON scalar or tuple: {type(x)}")
+
+
+def _meta_key(x):
+    """A custom node's static data as JSON for a cache key (never decoded): also
+    enums, bytes and NumPy arrays (by hash), wrapped ones too (MJX's static arrays)."""
+    if isinstance(x, enum.Enum):
+        return [_type_name(type(x)), _meta_key(x.value)]
+    if x is None or isinstance(x, bool | int | float | str):
+        return x
+    if isinstance(x, bytes):
+        return ["bytes", hashlib.sha256(x).hexdigest()]
+    if isinstance(x, tuple | list):
+        return [type(x).__name__, [_meta_key(y) for y in x]]
+    a = getattr(x, "array", x)
+    if isinstance(a, np.ndarray | np.generic) and a.dtype.kind not in "OV":
+        a = np.ascontiguousarray(a)
+        return ["array", a.dtype.str, a.shape, hashlib.sha256(a.tobytes()).hexdigest()]
+    raise TypeError(f"no cache key for {type(x)}")
+
+
+def _tree_json(treedef, meta: Callable = _meta_json):
+    """``treedef`` as JSON: ``"*"`` a leaf, null a None; otherwise ``{"kind":
+    tuple | list | dict | namedtuple | custom, "type": "module:qualname" (the last
+    two), "keys" (dict), "meta": the static data (custom, by ``meta``), "children"}``."""
+    nd = treedef.node_data()
+    if nd is None:
+        return "*"
+    t, data = nd
+    if t is type(None):
+        return None
+    node: dict = {"kind": t.__name__}
+    if t is dict:
+        if not all(type(k) is str for k in data):
+            raise TypeError("dict keys other than strings")
+        node["keys"] = list(data)
+    elif t not in (tuple, list):
+        node["kind"] = "namedtuple" if _is_namedtuple(t) else "custom"
+        node["type"] = _type_name(t)
+        if node["kind"] == "custom":
+            node["meta"] = meta(data)
+    node["children"] = [_tree_json(c, meta) for c in treedef.children()]
+    return node
+
+
+def _jaxservo_type(name: str, kind: str) -> type:
+    """The type ``module:qualname`` of a tree's node: a NamedTuple (``kind``
+    namedtuple) or a registered dataclass (custom) defined in a ``jaxservo``
+    module; anything else raises."""
+    module, _, qualname = name.partition(":")
+    parts = module.split(".")
+    if parts[0] != "jaxservo" or not all(p.isidentifier() and not p.startswith("__") for p in parts):
+        raise TypeError(f"not a jaxservo type: {name!r}")
+    t = sys.modules.get(module) or importlib.import_module(module)
+    for p in qualname.split("."):
+        if not p.isidentifier():
+            raise TypeError(f"not a jaxservo type: {name!r}")
+        t = getattr(t, p)
+    ok = _is_namedtuple(t) if kind == "namedtuple" else dataclasses.is_dataclass(t)
+    if not (isinstance(t, type) and ok and _type_name(t) == name):
+        raise TypeError(f"not a jaxservo {kind}: {name!r}")
+    return t
+
+
+def _tree_from_json(node):
+    """The treedef of :func:`_tree_json`'s ``node``; nodes other than builtin
+    tuples, lists, dicts, None and :func:`_jaxservo_type`'s types raise."""
+    if node == "*":
+        return jax.tree.structure(0)
+    if node is None:
+        return jax.tree.structure(None)
+    kind = node["kind"]
+    kids = [_tree_from_json(c) for c in node["children"]]
+    if kind in ("tuple", "list"):
+        nd = (tuple if kind == "tuple" else list), None
+    elif kind == "dict":
+        keys = node["keys"]
+        if not (all(type(k) is str for k in keys) and len(keys) == len(kids)):
+            raise TypeError("bad dict node")
+        nd = dict, keys
+    elif kind in ("namedtuple", "custom"):
+        t = _jaxservo_type(node["type"], kind)
+        tup = lambda x: tuple(map(tup, x)) if type(x) is list else x  # noqa: E731
+        nd = t, (None if kind == "namedtuple" else tup(node["meta"]))
+    else:
+        raise TypeError(f"bad node kind {kind!r}")
+    treedef = jax.tree_util.PyTreeDef.from_node_data_and_children(jax.tree_util.default_registry, nd, kids)
+    if _tree_json(treedef) != node:
+        raise TypeError("a tree that does not encode back to its JSON")
+    return treedef
+
+
+def _read_export(path: Path):
+    """``(Exported, output treedef)`` of an entry of :func:`kept_program`;
+    a file that is not one (corrupt, truncated, foreign) raises."""
+    data = path.read_bytes()
+    n0, n1 = len(_EXPORT_MAGIC), len(_EXPORT_MAGIC) + _EXPORT_LENGTHS.size
+    if not data.startswith(_EXPORT_MAGIC) or len(data) < n1 + 32:
+        raise ValueError("not an export entry")
+    n_tree, n_blob = _EXPORT_LENGTHS.unpack(data[n0:n1])
+    digest, body = data[n1 : n1 + 32], data[n1 + 32 :]
+    if len(body) != n_tree + n_blob or hashlib.sha256(body).digest() != digest:
+        raise ValueError("a corrupt export entry")
+    out_tree = _tree_from_json(json.loads(body[:n_tree].decode()))
+    return jax.export.deserialize(bytearray(body[n_tree:])), out_tree
+
+
+def _write_export(path: Path, blob: bytes, out_tree) -> None:
+    """Write an entry (atomically: a temporary file renamed)."""
+    tree = json.dumps(_tree_json(out_tree), separators=(",", ":")).encode()
+    body = tree + bytes(blob)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    header = _EXPORT_MAGIC + _EXPORT_LENGTHS.pack(len(tree), len(blob)) + hashlib.sha256(body).digest()
+    tmp.write_bytes(header + body)
+    tmp.replace(path)
+
+
+#: The programs :func:`kept_program` compiled in this process, by file.
+_KEPT: dict[Path, tuple] = {}
+
+
+def _is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _aval(x) -> tuple:
+    """``(shape, dtype name)`` of a leaf (an array's own dtype: ``np.result_type``
+    of a JAX array warns)."""
+    return np.shape(x), str(x.dtype if hasattr(x, "dtype") else np.result_type(x))
+
+
+def _raw(leaves: list) -> tuple[list, list]:
+    """The leaves with PRNG key arrays as their key data, and each key's impl (None: not a key)."""
+    impls = [jax.random.key_impl(x) if _is_key(x) else None for x in leaves]
+    return [jax.random.key_data(x) if i is not None else x for x, i in zip(leaves, impls, strict=True)], impls
+
+
+def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callable[..., object] | None:
+    """``fun`` compiled for arguments shaped as ``args``, as ``call(*args) ->
+    fun(*args)`` (``call()``: on ``args`` themselves), through a traced program
+    kept in the persistent compilation cache's folder; None when no cache is
+    configured, or on any failure (the caller then runs its jitted function).
+
+    The first process traces and lowers ``fun`` on the arguments' leaves
+    (``jax.export``, flat in and out; PRNG keys as their key data) and writes
+    one file, named (:func:`_export_path`) by ``kind``, ``parts`` (the static
+    settings: every value ``fun`` closes over that shapes the program), the
+    arguments' tree (:func:`_tree_json`, static arrays by hash), shapes and key
+    impls: a checksummed header, the output tree as JSON and the serialized
+    program (StableHLO and array shapes). Later processes load it and skip
+    tracing and lowering (most of a warm start); XLA's executable comes from
+    the compilation cache. Loading runs no Python code from the file: only the
+    arrays' program, and a tree of builtin tuples, lists, dicts, None and
+    ``jaxservo``'s NamedTuples and dataclasses (:func:`_tree_from_json`); an
+    entry failing a check is deleted and ignored. Every process runs the
+    deserialized program, so the results are the same. ``call`` raises
+    ``ValueError`` for arguments of another tree, shapes or dtypes."""
+    leaves, treedef = jax.tree.flatten(args)
+    try:
+        raw, impls = _raw(leaves)
+        avals = [_aval(x) for x in raw]
+        in_key = json.dumps(_tree_json(treedef, _meta_key), sort_keys=True)
+        path = _export_path(kind, (in_key, avals, [str(i) for i in impls], *parts))
+        if path is None:
+            return None
+        if path not in _KEPT:  # not compiled in this process yet
+            _KEPT[path] = _compile(path, fun, raw, impls, treedef)
+    except Exception:  # noqa: BLE001 (no cache, or a stale or unreadable entry: the caller's jit)
+        return None
+    c, out_tree = _KEPT[path]
+
+    def call(*new):
+        xs = raw
+        if new:
+            flat, tree = jax.tree.flatten(new)
+            xs, new_impls = _raw(flat)
+            same = [_aval(x) for x in xs] == avals and new_impls == impls
+            if tree != treedef or not same:
+                raise ValueError(f"{kind}: arguments of another tree or shapes than the kept program's")
+        return jax.tree.unflatten(out_tree, c(*xs))
+
+    call.path = path  # the entry (one per program)
+    return call
+
+
+def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tuple:
+    """``(executable, output treedef)`` of the entry at ``path``: loaded, or traced
+    and written first; an unreadable entry is deleted (and raises)."""
+    if path.is_file():
+        try:
+            exported, out_tree = _read_export(path)
+        except Exception:
+            path.unlink(missing_ok=True)  # the next process writes it again
+            raise
+    else:
+        box = {}
+
+        def flat(*xs):
+            xs = [
+                x if i is None else jax.random.wrap_key_data(x, impl=i)
+                for x, i in zip(xs, impls, strict=True)
+            ]
+            ys, box["tree"] = jax.tree.flatten(fun(*jax.tree.unflatten(treedef, xs)))
+            return ys
+
+        specs = [jax.ShapeDtypeStruct(*_aval(x)) for x in raw]
+        blob = jax.export.export(jax.jit(flat))(*specs).serialize()
+        out_tree = box["tree"]
+        _write_export(path, blob, out_tree)
+        exported = jax.export.deserialize(blob)
+    if len(exported.out_avals) != out_tree.num_leaves:
+        raise ValueError("an output tree that does not match the program")
+    return jax.jit(exported.call).lower(*raw).compile(), out_tree
+
+
+class KeptJit:
+    """``jax.jit(fun)`` whose programs go through :func:`kept_program` (``kind``,
+    ``parts``): called like the jit, it traces ``fun`` only where no earlier
+    process kept it, and falls back to the jit where nothing can be kept.
+    ``_cache_size()``: the programs it has run (kept or jitted)."""
+
+    def __init__(self, kind: str, fun: Callable, parts: tuple):
+        self.kind, self.fun, self.parts = kind, fun, parts
+        self._jit = jax.jit(fun)
+        self._kept: set = set()
+
+    def __call__(self, *args):
+        run = kept_program(self.kind, self.fun, args, self.parts)
+        if run is None:
+            return self._jit(*args)
+        self._kept.add(run.path)
+        return run(*args)
+
+    def _cache_size(self) -> int:
+        return len(self._kept) + self._jit._cache_size()
