@@ -69,8 +69,9 @@ bench_compile (experiments/bench_compile.py)::
 bench_latency (latency.json, experiments/bench_latency.py)::
 
     what?: str, environment?, repeat?: int,
+    git?: {commit: str, dirty?: bool},
     cases: [{case: str, what?: str, expect_exit?: int, source_changed?: bool,
-             cold: RUN, warm: RUN}]
+             git?: {commit: str, dirty?: bool}, cold: RUN, warm: RUN}]
       RUN = {wall_s: number, trace_s: number, lower_s: number, xla_s: number,
              exit?: int, compiles?: int, cache_hits?: int, runs?: int,
              wall_s_min?: number, jax_imported?: bool}
@@ -658,6 +659,8 @@ def read_compile(doc: Doc) -> CompileTable:
 
 def read_latency(doc: Doc) -> LatencyTable:
     rows, changed = [], []
+    top = doc.string("git", "commit") if isinstance(doc.raw(("git",)), dict) else None
+    later: dict[str, list[str]] = {}  # cases measured at another commit than the file's
     for p in doc.rows("cases"):
         case = doc.string(*p, "case")
         what = doc.string(*p, "what", required=False) or ""
@@ -676,6 +679,10 @@ def read_latency(doc: Doc) -> LatencyTable:
         rows.append((case, what, 0 if expect is None else expect, *runs))
         if doc._get((*p, "source_changed"), lambda x: isinstance(x, bool), "a boolean", False):
             changed.append(case)
+        if isinstance(doc.raw((*p, "git")), dict):
+            commit = doc.string(*p, "git", "commit")
+            if commit != top:
+                later.setdefault(commit[:7], []).append(case)
     repeat = doc.integer("repeat", required=False)
     notes = [
         "Cold: a new process on an empty persistent compilation cache; warm: a new process on the cache "
@@ -687,6 +694,9 @@ def read_latency(doc: Doc) -> LatencyTable:
         notes.append(f"Cases run {repeat} times show the median wall time (and the fastest).")
     if changed:
         notes.append(f"jaxservo's sources changed during {', '.join(changed)}: cold and warm not comparable.")
+    at = f" (the rest at {top[:7]})" if top else ""
+    for commit, names in later.items():
+        notes.append(f"Measured separately at commit {commit}{at}: {', '.join(names)}.")
     title = doc.string("what", required=False) or "Command latency"
     return LatencyTable(title, doc.file, rows, notes, machine_line(doc))
 
