@@ -329,11 +329,9 @@ def rollout(
     no = jnp.zeros((), bool)
     flags0 = (no, no, no, jnp.zeros((), jnp.int32))
     body = jax.checkpoint(frame, prevent_cse=False) if settings.remat else frame
-    # Batched from the start under vmap (jaxservo._scan), but ``started``: the
-    # same for every episode, it keeps the law's first-frame init a branch.
-    d0, pi0, tied, flags0 = tie((d0, pi0, vs0, flags0), episode, key)
-    carry0 = (d0, pi0, tied._replace(started=vs0.started), flags0)
-    (_, _, _, flags), hist = jax.lax.scan(body, carry0, (keys, jnp.arange(frames)))
+    # Batched from the start under vmap (jaxservo._scan; vs0 is already).
+    d0, pi0, flags0 = tie((d0, pi0, flags0), episode, key)
+    (_, _, _, flags), hist = jax.lax.scan(body, (d0, pi0, vs0, flags0), (keys, jnp.arange(frames)))
     st = settling(hist.pixel_error, settings.vision.settle_px, frame_dt, settings.vision.settle_dwell_s)
     return ArmRollout(
         history=hist,

@@ -213,11 +213,8 @@ def rollout(
         return (T_w_c @ Pose.exp(applied(out.v_c) * dt), state), rec
 
     step = jax.checkpoint(body, prevent_cse=False) if settings.remat else body
-    # Batched from the start under vmap (jaxservo._scan), but ``started``: the
-    # same for every episode, it keeps the law's first-step init a branch.
-    T0, tied = tie((T0, state0), episode, key)
-    carry0 = (T0, tied._replace(started=state0.started))
-    (_, state), hist = jax.lax.scan(step, carry0, (keys, jnp.arange(steps)))
+    T0 = tie(T0, episode, key)  # batched from the start under vmap (jaxservo._scan; state0 is already)
+    (_, state), hist = jax.lax.scan(step, (T0, state0), (keys, jnp.arange(steps)))
     first = jnp.where(state.done, jnp.sum(hist.active.astype(jnp.int32)), steps)
     st = vl.settling(hist.pixel_error, law.settle_px, dt, law.settle_dwell_s)
     return Rollout(

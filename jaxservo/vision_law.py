@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo._checks import check_shape
+from jaxservo._scan import tie
 from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, quantize
 from jaxservo.depth import DepthResult, depth_from_face, depth_from_plane
 from jaxservo.geometry import PlanarPoints
@@ -341,9 +342,10 @@ def _model(episode) -> tuple[Camera, Array, Array]:
 
 
 def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: Array, first: Array):
-    """``(e (2n,), L_hat (2n, 6), L(s, Z) (2n, 6), z_est (n,), valid)`` of an image
-    of ``n`` points under the controller's model; on the ``first`` frame the
-    ``constant`` form's ``L_first`` is this frame's ``L(s, Z)``."""
+    """``(e (2n,), L_hat (2n, 6), L_first (2n, 6), z_est (n,), valid)`` of an image
+    of ``n`` points under the controller's model; ``L_first`` (the ``constant``
+    form's matrix) is returned as given, or on the ``first`` frame as this
+    frame's ``L(s, Z)``."""
     cam, xy_star, z_const = _model(episode)
     est = target_depths(cam, uv, episode.face_model, settings.depth_method)
     # Materialize the depths once: fused into their consumers (every entry of
@@ -354,7 +356,7 @@ def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: A
     L_now = interaction_estimate("current", xy, xy_star, Z, episode.z_star)
     L_first = jnp.where(first, L_now, L_first)
     L_hat = interaction_estimate(episode.interaction, xy, xy_star, Z, episode.z_star, L_first)
-    return feature_error(cam, uv, episode.uv_star), L_hat, L_now, z_est, valid
+    return feature_error(cam, uv, episode.uv_star), L_hat, L_first, z_est, valid
 
 
 def vision_start(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:
@@ -362,13 +364,19 @@ def vision_start(episode, settings: VisionSettings, uv0: Array, z0: Array) -> Vi
     :func:`vision_step` sets ``L_first`` and the controller's state from its own
     image (what :func:`vision_init` computes), so a rollout runs the law once per
     frame and traces and compiles it once. ``uv0`` (n, 2), ``z0`` (n,): the
-    first frame's image and true depths (held for the one-frame latency)."""
+    first frame's image and true depths (held for the one-frame latency).
+
+    The placeholders are tied to the episode and the image
+    (:func:`jaxservo._scan.tie`: batched and differentiable with them, so a
+    vmapped scan carrying the state traces its body once); ``started`` is not:
+    the same for every episode, it keeps the first frame's controller init a
+    branch (``lax.cond``)."""
     n2 = 2 * uv0.shape[0]
     L, e = jnp.zeros((n2, 6), uv0.dtype), jnp.zeros((n2,), uv0.dtype)
     init = make_controller(episode.gain, settings, episode.mu).init
     ctrl = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(init, L, e))
-    no = jnp.zeros((), bool)
-    return VisionState(ctrl=ctrl, uv_held=uv0, z_held=z0, L_first=L, done=no, started=no)
+    ctrl, L, done = tie((ctrl, L, jnp.zeros((), bool)), episode, uv0)
+    return VisionState(ctrl=ctrl, uv_held=uv0, z_held=z0, L_first=L, done=done, started=jnp.zeros((), bool))
 
 
 def vision_init(episode, settings: VisionSettings, uv0: Array, z0: Array) -> VisionState:
@@ -402,7 +410,7 @@ def vision_step(
     err = jnp.sum(e_now * e_now)
     done = state.done | (err < settings.threshold)
     first = ~state.started
-    e, L_hat, L_now, z_est, valid = _law(episode, settings, uv_used, z_used, state.L_first, first)
+    e, L_hat, L_first, z_est, valid = _law(episode, settings, uv_used, z_used, state.L_first, first)
     law = make_controller(episode.gain, settings, episode.mu)
     # A branch, not a select: with ``started`` unbatched (the simulators keep it
     # so) the controller's init runs on the first frame only.
@@ -410,7 +418,6 @@ def vision_step(
     v_c, ctrl = law.step(L_hat, e, ctrl, dt)
     v_c = jnp.where(done, jnp.zeros_like(v_c), v_c)
     out = LawOutput(v_c=v_c, feature_error=err, z_est=z_est, z_true=z_used, z_valid=valid)
-    L_first = jnp.where(first, L_now, state.L_first)
     yes = jnp.ones((), bool)
     return out, VisionState(ctrl=ctrl, uv_held=uv, z_held=z_true, L_first=L_first, done=done, started=yes)
 
