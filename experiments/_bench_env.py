@@ -262,3 +262,27 @@ def jit_and_time(fn: Callable, *args, repeats: int = 3) -> tuple[dict[str, Any],
     f = made[-1]
     out = jax.block_until_ready(f(*args))
     return comp, out, time_call(f, *args)
+
+
+def time_chunks(f: Callable, batch, workers: int, repeats: int = 3) -> tuple[float, float, Any]:
+    """``f(batch)`` (a ``jax.jit`` of one batch-leading pytree) run as
+    :func:`jaxservo._chunks.map_chunks` does it, in ``workers`` chunks at once:
+    ``(compile_s, run_s, result)``, ``run_s`` the fastest of ``repeats`` calls
+    after the first (which compiles the chunk's program, once)."""
+    from jaxservo._chunks import map_chunks
+
+    programs: dict = {}
+
+    def compile(chunk):
+        if "c" not in programs:
+            t0 = time.perf_counter()
+            programs["c"] = f.lower(chunk).compile()
+            programs["compile_s"] = time.perf_counter() - t0
+        return programs["c"]
+
+    times, out = [], None
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        out = map_chunks(compile, batch, workers=workers)
+        times.append(time.perf_counter() - t0)
+    return programs["compile_s"], min(times[1:]), out

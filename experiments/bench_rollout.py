@@ -94,6 +94,27 @@ def worker(args) -> dict:
         run = min(runs)
         steps = args.batch * args.frames * n
         finite = bool(np.isfinite(np.asarray(out.history.q)).all())
+        # The same batch in chunks, one per core, at once (jaxservo._chunks):
+        # the program compiled once for the chunk's shape.
+        from _bench_env import time_chunks
+
+        from jaxservo._chunks import cores
+
+        k = cores()
+        chunked = None
+        if k > 1 and args.batch >= k:
+            one = lambda e, kk: rollout(sc.arm, sc.target, e, kk, frames=args.frames, settings=settings)  # noqa: E731
+            f = jax.jit(lambda b: jax.vmap(one)(*b))
+            c_compile_s, c_run, c_out = time_chunks(f, (eps, keys), k, args.repeats)
+            chunked = {
+                "chunks": k,
+                "compile_s": c_compile_s,
+                "run_s": c_run,
+                "env_steps_per_s": steps / c_run,
+                "max_q_deviation": float(
+                    np.max(np.abs(np.asarray(c_out.history.q) - np.asarray(out.history.q)))
+                ),
+            }
     return {
         "backend": "mjx",
         "flag": args.flag,
@@ -114,6 +135,7 @@ def worker(args) -> dict:
         "xla_temp_mb": mem.temp_size_in_bytes / 2**20 if mem is not None else None,
         "episodes_ok": int(ok.sum()),
         "finite": finite,
+        "in_chunks": chunked,
     }
 
 
@@ -229,6 +251,18 @@ def main() -> None:
             "ratio_vs_c_python_loop": on["env_steps_per_s"] / cpu["env_steps_per_s"],
             "flag_speedup": on["env_steps_per_s"] / off["env_steps_per_s"],
         }
+        if on.get("in_chunks"):
+            ch = on["in_chunks"]
+            row["mjx_chunks"] = {
+                **ch,
+                "ratio_vs_c_bare": ch["env_steps_per_s"] / bare[b]["env_steps_per_s"],
+                "ratio_vs_c_python_loop": ch["env_steps_per_s"] / cpu["env_steps_per_s"],
+            }
+            print(
+                f"batch {b}: MJX in {ch['chunks']} chunks at once {ch['env_steps_per_s']:,.0f}/s,"
+                f" {row['mjx_chunks']['ratio_vs_c_bare']:.2f}x bare C (max |q - one call's| {ch['max_q_deviation']:.1e})",
+                flush=True,
+            )
         rows.append(row)
         print(
             f"batch {b}: MJX {on['env_steps_per_s']:,.0f}/s (no flag {off['env_steps_per_s']:,.0f}/s),"

@@ -35,10 +35,11 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from _bench_env import compile_times, environment, jax_cache  # noqa: E402
+from _bench_env import compile_times, environment, jax_cache, time_chunks  # noqa: E402
 
 import jaxservo as js  # noqa: E402
 from jaxservo import io  # noqa: E402
+from jaxservo._chunks import cores  # noqa: E402
 from jaxservo.baselines import opencv_ippe_square  # noqa: E402
 from jaxservo.ibvs import form_index, source_index  # noqa: E402
 from jaxservo.sim_camera import Episode, ServoSettings, rollout  # noqa: E402
@@ -170,6 +171,33 @@ def run(args):
             if method == SETTINGS.vision.pinv_method and n >= n_np and t_jax is None:
                 out = make()(sub, keys)
                 t_jax = np.asarray(out.history.t_w_c[:n_np, -1])
+    # The default at the large batches in chunks, one per core, at once (as
+    # jaxservo run and the tuning gradient run their batches): one program,
+    # compiled for the chunk.
+    k = cores()
+    for n in [s for s in sizes if s >= 1024] if k > 1 else []:
+        sub = jax.tree_util.tree_map(lambda x, n=n: np.asarray(x)[:n], ep)
+        keys = np.asarray(jax.random.split(jax.random.PRNGKey(0), n))
+        one = lambda e, kk: rollout(CAM, FACE, e, kk, steps=args.steps, settings=SETTINGS)  # noqa: E731
+        f = jax.jit(lambda b, one=one: jax.vmap(one)(*b))
+        compile_s, run_s, _ = time_chunks(f, (sub, keys), k)
+        rate = n * args.steps / run_s
+        label = f"default, {k} chunks at once"
+        rows.append(
+            {
+                "method": label,
+                "batch": n,
+                "chunks": k,
+                "compile_s": compile_s,
+                "run_s": run_s,
+                "steps_per_s": rate,
+                "ratio_vs_numpy": rate / np_rate,
+            }
+        )
+        print(
+            f"  jaxservo {label:18s} batch {n:>5}: {rate:12,.0f} camera-steps/s  x{rate / np_rate:6.1f}",
+            flush=True,
+        )
     # Same trajectories: the final camera positions of the NumPy episodes agree.
     dev = float(np.max(np.abs(t_jax - np.asarray(t_np))))
     print(

@@ -51,13 +51,23 @@ bench_servo (experiments/bench_servo.py)::
     jaxservo: [{batch: int, steps_per_s: number, ratio_vs_numpy: number,
                 method?: str, compile?, compile_s?: number, run_s?: number}]
 
+bench_visp (experiments/bench_visp.py)::
+
+    steps: int, environment?,
+    visp: {SOURCE: {iterations_per_s: number}},
+    jaxservo: [{source: SOURCE, depth_sources?: [str] | null, batch: int, chunks: int,
+                steps_per_s: number, ratio_vs_visp: number, compile_s: number}]
+    agreement?: {SOURCE: {episodes: int, max_position_m: number, max_twist: number}}
+
 bench_rollout (experiments/bench_rollout.py)::
 
     args?: {dtype?: str, frames?: int}, environment?, compile?,
     c_python_loop: {env_steps_per_s: number},
     rows: [{batch: int, mjx: {env_steps_per_s: number, compile_s?: number, compile?},
             c_bare_env_steps_per_s: number, ratio_vs_c_bare: number,
-            ratio_vs_c_python_loop: number, compile?}]
+            ratio_vs_c_python_loop: number, compile?,
+            mjx_chunks?: {chunks: int, env_steps_per_s: number, compile_s: number,
+                          ratio_vs_c_bare: number, ratio_vs_c_python_loop: number}}]
 
 bench_compile (experiments/bench_compile.py)::
 
@@ -113,6 +123,7 @@ DEFAULT_FILES = (
     "docs/bench/bench_depth.json",
     "docs/bench/bench_face.json",
     "docs/bench/bench_servo.json",
+    "docs/bench/bench_visp.json",
     "docs/bench/bench_rollout.json",
     "docs/bench/bench_compile.json",
     "docs/bench/latency.json",
@@ -548,6 +559,46 @@ def read_servo(doc: Doc) -> Table:
     return Table(title, doc.file, "camera-steps/s", [label], rows, _top_compile_note(doc), machine_line(doc))
 
 
+def read_visp(doc: Doc) -> Table:
+    steps = doc.integer("steps")
+    rows, peers = [], []
+    for p in doc.rows("jaxservo"):
+        source = doc.string(*p, "source")
+        label = f"ViSP 3.5 loop, {source} depths"
+        if label not in peers:
+            peers.append(label)
+        declared = doc.raw((*p, "depth_sources"))
+        if not (declared is MISSING or declared is None or isinstance(declared, list)):
+            doc.fail((*p, "depth_sources"), f"expected a list or null, got {_kind_name(declared)}")
+        solver = "solver if used" if isinstance(declared, list) and declared else "solver every frame"
+        chunks = doc.integer(*p, "chunks")
+        rows.append(
+            Row(
+                f"free camera, {steps} steps, {_esc(source)} depths, {solver}, {chunks} chunk(s) at once",
+                doc.integer(*p, "batch"),
+                doc.number(*p, "steps_per_s"),
+                {
+                    label: Cell(
+                        doc.number("visp", source, "iterations_per_s"), doc.number(*p, "ratio_vs_visp")
+                    )
+                },
+                doc.number(*p, "compile_s"),
+                None,
+            )
+        )
+    notes = []
+    agreement = doc.obj("agreement", required=False) or {}
+    for source in agreement:
+        notes.append(
+            f"{source} depths, first {doc.integer('agreement', source, 'episodes')} episodes against ViSP's:"
+            f" max |t_w_c| deviation {fmt_err(doc.number('agreement', source, 'max_position_m'))} m,"
+            f" max |v_c(0)| deviation {fmt_err(doc.number('agreement', source, 'max_twist'))}"
+            + (" (different estimators: not expected to agree)" if source != "true" else "")
+        )
+    title = "The free camera against ViSP's C++ loop (vpServo + vpSimulatorCamera, one thread)"
+    return Table(title, doc.file, "camera-steps/s", peers, rows, notes, machine_line(doc))
+
+
 def read_rollout(doc: Doc) -> Table:
     dtype = doc.string("args", "dtype", required=False) if doc.obj("args", required=False) else None
     frames = doc.integer("args", "frames", required=False) if doc.obj("args", required=False) else None
@@ -576,6 +627,23 @@ def read_rollout(doc: Doc) -> Table:
                 warm,
             )
         )
+        ch = (*p, "mjx_chunks")
+        if doc.obj(*ch, required=False) is not None:
+            rows.append(
+                Row(
+                    f"{what}, {doc.integer(*ch, 'chunks')} chunks at once",
+                    doc.integer(*p, "batch"),
+                    doc.number(*ch, "env_steps_per_s"),
+                    {
+                        bare_label: Cell(
+                            doc.number(*p, "c_bare_env_steps_per_s"), doc.number(*ch, "ratio_vs_c_bare")
+                        ),
+                        loop_label: Cell(loop, doc.number(*ch, "ratio_vs_c_python_loop")),
+                    },
+                    doc.number(*ch, "compile_s"),
+                    None,
+                )
+            )
     title = "Arm closed loop (an env-step is one physics step, vision included)"
     return Table(
         title,
@@ -708,6 +776,7 @@ READERS = {
     "bench_depth": read_depth,
     "bench_servo": read_servo,
     "bench_rollout": read_rollout,
+    "bench_visp": read_visp,
 }
 
 

@@ -294,20 +294,32 @@ def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tupl
 class KeptJit:
     """``jax.jit(fun)`` whose programs go through :func:`kept_program` (``kind``,
     ``parts``): called like the jit, it traces ``fun`` only where no earlier
-    process kept it, and falls back to the jit where nothing can be kept.
-    ``_cache_size()``: the programs it has run (kept or jitted)."""
+    process kept it, and falls back to the jit where nothing can be kept
+    (always with ``keep=False``: a function whose code the key cannot name).
+    :meth:`prepare` compiles without running. ``_cache_size()``: the programs
+    it has run or prepared (kept or jitted)."""
 
-    def __init__(self, kind: str, fun: Callable, parts: tuple):
-        self.kind, self.fun, self.parts = kind, fun, parts
+    def __init__(self, kind: str, fun: Callable, parts: tuple, *, keep: bool = True):
+        self.kind, self.fun, self.parts, self.keep = kind, fun, parts, keep
         self._jit = jax.jit(fun)
         self._kept: set = set()
+        self._lowered: dict = {}
 
     def __call__(self, *args):
-        run = kept_program(self.kind, self.fun, args, self.parts)
-        if run is None:
-            return self._jit(*args)
-        self._kept.add(run.path)
-        return run(*args)
+        return self.prepare(*args)(*args)
+
+    def prepare(self, *args) -> Callable:
+        """The program of ``fun`` for arguments shaped as ``args``, compiled (or
+        loaded), as a function of such arguments; nothing runs."""
+        run = kept_program(self.kind, self.fun, args, self.parts) if self.keep else None
+        if run is not None:
+            self._kept.add(run.path)
+            return run
+        leaves, treedef = jax.tree.flatten(args)
+        key = (treedef, tuple(_aval(x) for x in leaves))
+        if key not in self._lowered:
+            self._lowered[key] = self._jit.lower(*args).compile()
+        return self._lowered[key]
 
     def _cache_size(self) -> int:
-        return len(self._kept) + self._jit._cache_size()
+        return len(self._kept) + len(self._lowered)

@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import _thread
 import argparse
+import atexit
 import contextlib
 import dataclasses
 import datetime
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -118,17 +120,23 @@ def _compare(cfg, out, args):
 
 
 def _run_arm(cfg, out: Path, args) -> dict:
+    import threading
+
     import numpy as np
 
     from jaxservo import config as cfgmod
     from jaxservo import io, plots
     from jaxservo.scenario import format_summary, run_scenario
 
+    # matplotlib loads while the rollout computes (figures need its results).
+    figures_ready = threading.Thread(target=plots.preload, name="jaxservo-plots", daemon=True)
+    figures_ready.start()
     summary, main = run_scenario(cfg, _progress)
     text = format_summary(summary)
     io.atomic_write_text(out / "summary.txt", text + "\n")
     io.write_npz(out / "trajectory.npz", main.history._asdict())
     uv_star = np.asarray(summary["scenario"]["uv_star_px"])
+    figures_ready.join()
     figures = plots.arm_figures(main.history, uv_star, summary["scenario"]["image_size_px"], out)
     # summary.json after the figures: a folder with it has every output.
     io.write_json(
@@ -492,6 +500,24 @@ def main(argv: list[str] | None = None) -> int:
         return _main(argv)
 
 
+def console() -> None:
+    """The ``jaxservo`` executable: :func:`main`, then the exit handlers and a
+    direct exit with its status. Skipped: only the interpreter's teardown of
+    its modules (about 0.5 s once JAX has run: the freeing of XLA's executables
+    and threads); every file is closed and written by then. An uncaught
+    exception propagates as usual."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    run_exit_handlers = getattr(atexit, "_run_exitfuncs", None)  # CPython's
+    if run_exit_handlers is None:
+        sys.exit(code)
+    run_exit_handlers()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     from jaxservo import config as cfgmod
@@ -536,4 +562,4 @@ def _raised(e: BaseException, *classes: str) -> bool:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

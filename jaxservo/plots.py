@@ -17,6 +17,20 @@ from jaxservo.stats import interval_yerr, wilson_interval
 VERTEX_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
 
+def preload() -> None:
+    """Import matplotlib's figure, Agg and 3D modules and draw one small figure
+    (fonts loaded), so that the figures that follow start at once: the CLI runs
+    it in a thread while the rollout computes (the GIL is free then)."""
+    import io as _io
+
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401 (the "3d" projection)
+
+    fig = Figure(figsize=(1, 1))
+    fig.subplots().set_title("x")
+    fig.savefig(_io.BytesIO(), format="png", dpi=20)
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=120)  # Agg, by the file's extension; no backend is switched

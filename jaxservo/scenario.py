@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxservo._chunks import map_chunks, n_chunks
 from jaxservo._export import kept_program
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
@@ -359,19 +360,20 @@ def _same_key_data(seed: int, n: int) -> np.ndarray:
 
 
 def _compiled_rollout(arm: Arm, target: Target, eps: ArmEpisode, key_data: np.ndarray, *, frames, settings):
-    """:func:`rollout_batch` compiled for these arguments (``key_data``: of the
-    keys, :func:`_same_key_data`), as ``run() -> ArmRollout``; through the
-    persistent cache's traced program where there is one (:func:`jaxservo._export.kept_program`)."""
+    """:func:`rollout_batch` compiled for arguments shaped as these (``key_data``:
+    of the keys, :func:`_same_key_data`), as ``call(eps, key_data) -> ArmRollout``
+    on a batch of that shape; through the persistent cache's traced program
+    where there is one (:func:`jaxservo._export.kept_program`)."""
 
     def fun(a, t, e, kd):
         return rollout_batch(a, t, e, jax.random.wrap_key_data(kd), frames=frames, settings=settings)
 
     run = kept_program("rollout", fun, (arm, target, eps, key_data), (frames, settings))
     if run is not None:
-        return run
+        return lambda e, kd: run(arm, target, e, kd)
     keys = jax.random.wrap_key_data(key_data)
     c = rollout_batch.lower(arm, target, eps, keys, frames=frames, settings=settings).compile()
-    return lambda: c(arm, target, eps, keys)
+    return lambda e, kd: c(arm, target, e, jax.random.wrap_key_data(kd))
 
 
 def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: None):
@@ -393,13 +395,23 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
         depth_source=np.array([_index("depth_source", DEPTH_SOURCES, s) for _, s in pairs], np.int32),
     )
     key_data = _same_key_data(cfg.seed, len(rules))  # the same noise for every rule
-    progress(f"compiling the rollout ({len(rules)} episode(s), {frames} frames x {n} physics steps)")
+    k = n_chunks(len(rules))
+    progress(
+        f"compiling the rollout ({len(rules)} episode(s) in {k} chunk(s) at once,"
+        f" {frames} frames x {n} physics steps)"
+    )
     t1 = time.perf_counter()
-    compiled = _compiled_rollout(sc.arm, sc.target, eps, key_data, frames=frames, settings=settings)
-    t2 = time.perf_counter()
-    progress(f"compiled in {t2 - t1:.1f} s; running")
-    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled()))
-    t3 = time.perf_counter()
+    stamp = {}
+
+    def compile_chunk(chunk):
+        call = _compiled_rollout(sc.arm, sc.target, *chunk, frames=frames, settings=settings)
+        stamp["compiled"] = time.perf_counter()
+        progress(f"compiled in {stamp['compiled'] - t1:.1f} s; running")
+        return lambda c: call(*c)
+
+    # The rules' episodes in chunks, one per core, at once (jaxservo._chunks).
+    out = map_chunks(compile_chunk, (eps, key_data), workers=k)
+    t2, t3 = stamp["compiled"], time.perf_counter()
     progress(f"ran {len(rules) * frames * n} physics steps in {t3 - t2:.2f} s")
     pick = lambda i: jax.tree.map(lambda x: x[i], out)
     main = pick(pairs.index(own))

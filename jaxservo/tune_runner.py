@@ -61,10 +61,12 @@ import numpy as np
 
 from jaxservo import config as cfgmod
 from jaxservo import io
+from jaxservo._chunks import map_chunks
 from jaxservo._export import KeptJit, kept_program
 from jaxservo.io import atomic_open, atomic_write_text, write_json, write_yaml
 from jaxservo.scenario import build_scenario
 from jaxservo.tune import (
+    Evaluation,
     LossFn,
     LossTerms,
     Scenarios,
@@ -73,6 +75,7 @@ from jaxservo.tune import (
     grid_points,
     initial_params,
     loss_and_grad,
+    masked_mean,
     natural,
     param_names,
     quantities,
@@ -106,18 +109,54 @@ class Compiled(NamedTuple):
     grid: Callable  # batch_terms vmapped over a batch of theta (the grid search)
 
 
+class Chunked:
+    """``fn(sc, theta, batch)`` on the batch in chunks, one per core, at once
+    (:func:`jaxservo._chunks.map_chunks`): ``fn`` (a :class:`KeptJit`) is
+    compiled once, for the chunk's shape. ``per_episode(result)`` picks the
+    result's per-episode parts (batch axis leading); ``finish(joined, batch)``
+    makes the function's result from them, joined over the whole batch.
+    ``_cache_size()``: ``fn``'s."""
+
+    def __init__(self, fn: KeptJit, per_episode: Callable, finish: Callable):
+        self.fn, self.per_episode, self.finish = fn, per_episode, finish
+
+    def __call__(self, sc, theta, batch: Scenarios):
+        def compile(chunk):
+            run = self.fn.prepare(sc, theta, chunk)
+            return lambda c: self.per_episode(run(sc, theta, c))
+
+        return self.finish(map_chunks(compile, batch), batch)
+
+    def _cache_size(self) -> int:
+        return self.fn._cache_size()
+
+
+@functools.cache
+def _masked_mean():
+    return jax.jit(masked_mean)
+
+
+def _evaluation(joined, batch: Scenarios) -> Evaluation:
+    """The :class:`jaxservo.tune.Evaluation` of a batch from its episodes' terms
+    and gradients (:func:`jaxservo.tune.masked_mean`, as ``loss_and_grad``)."""
+    terms, grads = joined
+    loss, grad, used = _masked_mean()(terms.loss, grads, np.asarray(batch.ok))
+    return Evaluation(loss=loss, grad=grad, used=used, terms=terms, grads=grads)
+
+
 @functools.lru_cache(maxsize=8)
 def compiled(cfg: TuneConfig, loss_fn: LossFn | None = None) -> Compiled:
     """The jitted gradient and forward-batch functions of ``cfg`` (and of the
     user-supplied ``loss_fn``, :data:`jaxservo.tune.LossFn`), shared by every
     call with an equal config and the same function (so a test, a notebook and
-    the runner compile once)."""
+    the runner compile once). The gradient and the forward batch run their
+    batch in chunks, one per core (:class:`Chunked`); the gradient's program is
+    kept traced unless there is a ``loss_fn`` (code the key cannot name)."""
     grad = lambda sc, th, batch: loss_and_grad(cfg, sc, th, batch, loss_fn)  # noqa: E731
-    if loss_fn is None:  # kept traced (a user's loss function is code the key cannot name)
-        grad = KeptJit("tune-grad", grad, (_static_key(cfg),))
-    else:
-        grad = jax.jit(grad)
-    terms = jax.jit(lambda sc, th, batch: batch_terms(cfg, sc, th, batch, loss_fn))
+    grad = KeptJit("tune-grad", grad, (_static_key(cfg),), keep=loss_fn is None)
+    grad = Chunked(grad, lambda ev: (ev.terms, ev.grads), _evaluation)
+    terms = lambda sc, th, batch: batch_terms(cfg, sc, th, batch, loss_fn)  # noqa: E731
+    terms = Chunked(KeptJit("tune-terms", terms, (), keep=False), lambda t: t, lambda t, batch: t)
     grid = jax.jit(
         jax.vmap(lambda sc, th, batch: batch_terms(cfg, sc, th, batch, loss_fn), in_axes=(None, 0, None))
     )

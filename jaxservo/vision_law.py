@@ -37,6 +37,7 @@ from jaxservo.camera import Camera, in_view, normalize, pixel_noise, project, qu
 from jaxservo.depth import DepthResult, depth_from_face, depth_from_plane
 from jaxservo.geometry import PlanarPoints
 from jaxservo.ibvs import (
+    DEPTH_SOURCES,
     ControllerFactory,
     depths_of,
     form_index,
@@ -116,6 +117,13 @@ class VisionSettings(NamedTuple):
       controller: ``None`` (:func:`jaxservo.ibvs_controller` with the settings
         above), or a :class:`jaxservo.ibvs.ControllerFactory` ``(gain,
         settings, mu) -> Controller`` (see ``docs/extending.md``).
+      depth_sources: the depth sources (:data:`jaxservo.ibvs.DEPTH_SOURCES`)
+        the batch's episodes use, or ``None`` (any: the default). The depth
+        solver runs only where ``"estimated"`` is among them (``None``: every
+        frame, its estimate recorded whatever the episode's source); without
+        it ``z_est`` records ``z_star`` and ``z_valid`` is False, as for an
+        estimate that failed, and so would an episode of the ``estimated``
+        source run. Raises ``ValueError`` (when traced) for another name.
     """
 
     rate: float = 30.0
@@ -128,6 +136,18 @@ class VisionSettings(NamedTuple):
     pinv_method: str = "svd"
     depth_method: str = "paper"
     controller: ControllerFactory | None = None
+    depth_sources: tuple[str, ...] | None = None
+
+    def estimates_depths(self) -> bool:
+        """Whether the law runs the depth solver (``depth_sources``)."""
+        if self.depth_sources is None:
+            return True
+        bad = [s for s in self.depth_sources if s not in DEPTH_SOURCES]
+        if bad or not isinstance(self.depth_sources, tuple):
+            raise ValueError(
+                f"VisionSettings.depth_sources: a tuple of {DEPTH_SOURCES} or None, got {self.depth_sources!r}"
+            )
+        return "estimated" in self.depth_sources
 
 
 class Measurement(NamedTuple):
@@ -347,10 +367,13 @@ def _law(episode, settings: VisionSettings, uv: Array, z_true: Array, L_first: A
     form's matrix) is returned as given, or on the ``first`` frame as this
     frame's ``L(s, Z)``."""
     cam, xy_star, z_const = _model(episode)
-    est = target_depths(cam, uv, episode.face_model, settings.depth_method)
-    # Materialize the depths once: fused into their consumers (every entry of
-    # every L below), XLA recomputes the solver's last stages per entry.
-    z_est, valid = _materialize(jnp.where(est.valid, est.z, episode.z_star), est.valid)
+    if settings.estimates_depths():
+        est = target_depths(cam, uv, episode.face_model, settings.depth_method)
+        # Materialize the depths once: fused into their consumers (every entry of
+        # every L below), XLA recomputes the solver's last stages per entry.
+        z_est, valid = _materialize(jnp.where(est.valid, est.z, episode.z_star), est.valid)
+    else:  # no episode of the batch uses the estimate: no solver
+        z_est, valid = jnp.asarray(episode.z_star, uv.dtype), jnp.zeros((), bool)
     xy = normalize(cam, uv)
     Z = depths_of(episode.depth_source, z_true=z_true, z_est=z_est, z_const=z_const)
     L_now = interaction_estimate("current", xy, xy_star, Z, episode.z_star)

@@ -102,6 +102,34 @@ def servo_doc() -> dict:
     }
 
 
+def visp_doc() -> dict:
+    row = lambda source, declared, batch, chunks, rate, ratio: {  # noqa: E731
+        "source": source,
+        "depth_sources": [source] if declared else None,
+        "batch": batch,
+        "chunks": chunks,
+        "compile_s": 4.5,
+        "run_s": 0.5,
+        "steps_per_s": rate,
+        "ratio_vs_visp": ratio,
+    }
+    return {
+        "benchmark": "bench_visp",
+        "steps": 200,
+        "visp": {"true": {"iterations_per_s": 79687.2}, "estimated": {"iterations_per_s": 11811.0}},
+        "jaxservo": [
+            row("true", True, 4096, 2, 1863540.4, 23.386),
+            row("true", False, 4096, 1, 321008.0, 4.0283),
+            row("estimated", True, 1024, 2, 402161.0, 34.049),
+        ],
+        "agreement": {
+            "true": {"episodes": 256, "max_position_m": 8.06e-15, "max_twist": 1.06e-13},
+            "estimated": {"episodes": 256, "max_position_m": 0.0788, "max_twist": 0.774},
+        },
+        "environment": copy.deepcopy(ENV),
+    }
+
+
 def rollout_doc() -> dict:
     mjx = lambda rate, comp: {"backend": "mjx", "env_steps_per_s": rate, "compile_s": comp}  # noqa: E731
     return {
@@ -229,6 +257,7 @@ DOCS = {
     "bench_compile": compile_doc,
     "bench_depth": depth_doc,
     "bench_servo": servo_doc,
+    "bench_visp": visp_doc,
     "bench_rollout": rollout_doc,
     "bench_face": generic_doc,
 }
@@ -264,6 +293,13 @@ REQUIRED = {
         ("compile", "warm_s"),
     ]
     + [("jaxservo", i, k) for i in (0, 1) for k in ("batch", "steps_per_s", "ratio_vs_numpy")],
+    "bench_visp": [("steps",), ("jaxservo",), ("visp", "true", "iterations_per_s")]
+    + [
+        ("jaxservo", i, k)
+        for i in (0, 2)
+        for k in ("source", "batch", "chunks", "steps_per_s", "ratio_vs_visp", "compile_s")
+    ]
+    + [("agreement", "true", k) for k in ("episodes", "max_position_m", "max_twist")],
     "bench_rollout": [("c_python_loop",), ("c_python_loop", "env_steps_per_s"), ("rows",)]
     + [
         ("rows", i, *k)
@@ -379,6 +415,26 @@ def test_servo_rollout_and_generic_tables(tmp_path):
         "| tune_grad | 60.00 (trace 6.25, lower 0.50, XLA 53.25); 12 compiles, 0 cache hits | 9.00 (trace 8.00, lower 0.50, XLA 0.50) | 70.00 / - |"
         in out
     )
+
+
+def test_visp_table_shows_the_json_numbers(tmp_path):
+    code, out, err = run([write(tmp_path, "bench_visp", visp_doc())])
+    assert code == 0, err
+    assert (
+        "| free camera, 200 steps, true depths, solver if used, 2 chunk(s) at once | 4096 | 1,863,540 "
+        "| 79,687/s: 23.4x, ahead | - | 4.50 / - |"
+    ) in out
+    assert (
+        "| free camera, 200 steps, true depths, solver every frame, 1 chunk(s) at once | 4096 | 321,008"
+        in out
+    )
+    assert "| - | 11,811/s: 34.0x, ahead | 4.50 / - |" in out
+    assert "max \\|t_w_c\\| deviation 8.06e-15 m" in out
+    assert "7.88e-02 m, max \\|v_c(0)\\| deviation 7.74e-01 (different estimators" in out
+    bad = visp_doc()
+    bad["jaxservo"][0]["depth_sources"] = "true"
+    code, _, err = run([write(tmp_path, "bench_visp", bad)])
+    assert code == 2 and "jaxservo[0].depth_sources" in err and len(err.strip().splitlines()) == 1
 
 
 def test_latency_table_shows_the_json_numbers(tmp_path):
