@@ -53,7 +53,7 @@ def _scenario(jax, n: int, seed: int = 0):
     rot = jnp.deg2rad(
         jnp.asarray(cfg.initial_rotation_deg, dtype) + 2.0 * jax.random.normal(k2, (n, 3), dtype)
     )
-    eps, ok = episodes_from(sc, offsets, rot)
+    eps, ok = jax.jit(episodes_from)(sc, offsets, rot)  # one program (eagerly: one per operation)
     eps = eps._replace(noise_px=jnp.where(jnp.arange(n) % 2 == 0, 0.0, 0.5).astype(dtype))
     return cfg, sc, eps, ok, jax.random.split(k3, n)
 
