@@ -683,5 +683,7 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) > 3 and sys.argv[1] == "--worker" and sys.argv[3] == "--":
-        sys.exit(worker(sys.argv[2], sys.argv[4:]))
+        from jaxservo.cli import exit_now
+
+        exit_now(worker(sys.argv[2], sys.argv[4:]))  # as the jaxservo executable ends
     sys.exit(main())

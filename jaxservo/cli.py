@@ -506,7 +506,12 @@ def console() -> None:
     its modules (about 0.5 s once JAX has run: the freeing of XLA's executables
     and threads); every file is closed and written by then. An uncaught
     exception propagates as usual."""
-    code = main()
+    exit_now(main())
+
+
+def exit_now(code: int) -> None:
+    """End the process with ``code`` after its exit handlers, without the
+    interpreter's teardown (:func:`console`)."""
     sys.stdout.flush()
     sys.stderr.flush()
     run_exit_handlers = getattr(atexit, "_run_exitfuncs", None)  # CPython's

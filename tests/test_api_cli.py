@@ -167,3 +167,31 @@ def test_api_reference_is_current():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     assert mod.main(["--check"]) == 0, "run: python docs/build_api.py"
+
+
+def test_the_executable_exits_with_its_status_after_the_exit_handlers(tmp_path):
+    """``jaxservo`` (cli.console) skips only the interpreter's teardown: the exit
+    handlers run, buffered output is written, the status is main's."""
+    import subprocess
+    import sys
+
+    code = (
+        "import atexit, sys\n"
+        "from jaxservo.cli import exit_now\n"
+        "atexit.register(lambda: print('handler ran'))\n"
+        "sys.stdout.write('buffered, no newline')\n"
+        "exit_now(3)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 3 and r.stdout == "buffered, no newlinehandler ran\n", r
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("duration: -1\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxservo.cli", "run", "--config", str(bad), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "duration" in r.stderr, r
+    assert not (tmp_path / "o").exists()
