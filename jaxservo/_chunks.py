@@ -18,9 +18,9 @@ the caller.
 
 from __future__ import annotations
 
-import concurrent.futures
 import math
 import os
+import threading
 from collections.abc import Callable, Sequence
 
 import jax
@@ -95,6 +95,26 @@ def map_chunks(compile: Callable, batch, *, workers: int | None = None):
     call = compile(chunks[0])
     if len(chunks) == 1:
         return join([jax.device_get(call(chunks[0]))], n)
-    with concurrent.futures.ThreadPoolExecutor(len(chunks), thread_name_prefix="jaxservo-chunk") as ex:
-        outs = list(ex.map(lambda c: jax.device_get(call(c)), chunks))
+    outs: list = [None] * len(chunks)
+    errors: list = [None] * len(chunks)
+
+    def run(i):
+        try:
+            outs[i] = jax.device_get(call(chunks[i]))
+        except BaseException as e:  # noqa: BLE001 (raised below, in the caller's thread)
+            errors[i] = e
+
+    # Daemon threads: a Ctrl-C in the caller's join does not keep the process
+    # alive until the chunks' calls end.
+    threads = [
+        threading.Thread(target=run, args=(i,), name=f"jaxservo-chunk-{i}", daemon=True)
+        for i in range(len(chunks))
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for e in errors:
+        if e is not None:
+            raise e
     return join(outs, n)

@@ -122,8 +122,9 @@ class VisionSettings(NamedTuple):
         solver runs only where ``"estimated"`` is among them (``None``: every
         frame, its estimate recorded whatever the episode's source); without
         it ``z_est`` records ``z_star`` and ``z_valid`` is False, as for an
-        estimate that failed, and so would an episode of the ``estimated``
-        source run. Raises ``ValueError`` (when traced) for another name.
+        estimate that failed (an episode of the ``estimated`` source would
+        run on ``z_star``). Raises ``ValueError`` (when traced) for another
+        name.
     """
 
     rate: float = 30.0

@@ -90,19 +90,19 @@ def test_map_chunks_gives_the_unchunked_values(n, workers):
     seen, compiles = set(), []
 
     def compile(chunk):
-        compiles.append(threading.get_ident())
+        compiles.append(threading.current_thread().name)
         c = jax.jit(_f).lower(chunk).compile()
 
         def call(b):
-            seen.add(threading.get_ident())
+            seen.add(threading.current_thread().name)
             return c(b)
 
         return call
 
     got = _chunks.map_chunks(compile, (x, keys), workers=workers)
     k = min(n, workers)
-    assert compiles == [threading.get_ident()]
-    assert len(seen) == k and (k == 1 or threading.get_ident() not in seen)
+    assert compiles == [threading.current_thread().name]  # once, here, before the threads
+    assert len(seen) == k and (k == 1 or threading.current_thread().name not in seen)
     for name in ("y", "s"):
         assert got[name].shape == want[name].shape
         np.testing.assert_allclose(got[name], want[name], rtol=1e-15, atol=0)
