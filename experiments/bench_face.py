@@ -58,12 +58,13 @@ import cv2  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench_env import environment, error_quantiles, jax_cache, jit_and_time  # noqa: E402
+from _bench_env import environment, error_quantiles, jax_cache, jit_and_time, time_chunks  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
 import jaxservo as js  # noqa: E402
 from jaxservo import io  # noqa: E402
+from jaxservo._chunks import cores  # noqa: E402
 from jaxservo.baselines import opencv_ippe_square  # noqa: E402
 
 SIDE = 0.02
@@ -119,6 +120,28 @@ def bench_jax(P, uv, sizes, method, dtype):
             f"  jaxservo {method:6} {jnp.dtype(dtype).name:7} batch {n:>6}: {n / t:12,.0f} faces/s"
             f"  (compile cold {comp['cold_s']:.2f} s, warm {comp['warm_s']:.2f} s: {comp['warm_is']})",
             flush=True,
+        )
+    # The largest batch in chunks, one per core, at once (jaxservo._chunks):
+    # one program, compiled for the chunk.
+    k = cores()
+    if k > 1 and sizes[-1] >= k:
+        n = sizes[-1]
+        u = np.asarray(np.tile(uv, (-(-n // len(uv)), 1, 1))[:n], dtype)
+        one = lambda x, method=method: js.depth_from_face(cam, x, face, method=method)  # noqa: E731
+        compile_s, t, _ = time_chunks(jax.jit(jax.vmap(one)), u, k, repeats=5)
+        label = f"{method}, {k} chunks at once"
+        rows.append(
+            {
+                "method": label,
+                "batch": n,
+                "dtype": jnp.dtype(dtype).name,
+                "rate": n / t,
+                "solve_s": t,
+                "compile_s": compile_s,
+            }
+        )
+        print(
+            f"  jaxservo {label} {jnp.dtype(dtype).name:7} batch {n:>6}: {n / t:12,.0f} faces/s", flush=True
         )
     acc = None
     if out is not None:
@@ -193,8 +216,8 @@ def run(args, sizes, dtypes):
     print("-" * len(hdr))
     for r in rows:
         print(
-            f"{r['method']:7} {r['dtype']:8} {r['batch']:>7} {r['rate']:12,.0f} {r['compile']['cold_s']:7.2f}"
-            f" {r['compile']['warm_s']:7.2f} {r['ratios']['ippe']:8.2f}"
+            f"{r['method']:7} {r['dtype']:8} {r['batch']:>7} {r['rate']:12,.0f} {r['compile_s']:7.2f}"
+            f" {r.get('compile', {}).get('warm_s', float('nan')):7.2f} {r['ratios']['ippe']:8.2f}"
         )
     print(f"{'opencv':7} {'float64':8} {'1/call':>7} {peer_rate:12,.0f}")
     print("(x IPPE: jaxservo's rate over cv2.solvePnP(IPPE_SQUARE)'s, called per face from Python)")
