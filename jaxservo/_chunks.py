@@ -26,6 +26,8 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
+from jaxservo._export import _raw, _wrapped
+
 
 def cores() -> int:
     """The CPU cores this process may run on (``os.sched_getaffinity``)."""
@@ -39,10 +41,6 @@ def n_chunks(n: int, workers: int | None = None) -> int:
     """How many chunks a batch of ``n`` is cut into: one per core (``workers``,
     default :func:`cores`), at most ``n``, at least 1."""
     return max(1, min(n, cores() if workers is None else workers))
-
-
-def _is_key(x) -> bool:
-    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
 def split(tree, k: int) -> list:
@@ -61,18 +59,9 @@ def split(tree, k: int) -> list:
         raise ValueError("split: an empty batch")
     size = math.ceil(n / k)
     rows = np.minimum(np.arange(k * size), n - 1).reshape(k, size)
-    impls = [jax.random.key_impl(x) if _is_key(x) else None for x in leaves]
-    host = [
-        np.asarray(jax.random.key_data(x) if i is not None else x) for x, i in zip(leaves, impls, strict=True)
-    ]
-    out = []
-    for r in rows:
-        part = [
-            h[r] if i is None else jax.random.wrap_key_data(h[r], impl=i)
-            for h, i in zip(host, impls, strict=True)
-        ]
-        out.append(jax.tree.unflatten(treedef, part))
-    return out
+    raw, impls = _raw(leaves)
+    host = [np.asarray(x) for x in raw]
+    return [jax.tree.unflatten(treedef, _wrapped([h[r] for h in host], impls)) for r in rows]
 
 
 def join(chunks: Sequence, n: int):

@@ -213,6 +213,11 @@ def _raw(leaves: list) -> tuple[list, list]:
     return [jax.random.key_data(x) if i is not None else x for x, i in zip(leaves, impls, strict=True)], impls
 
 
+def _wrapped(xs: list, impls: list) -> list:
+    """The inverse of :func:`_raw`: key data wrapped again as keys where ``impls`` names one."""
+    return [x if i is None else jax.random.wrap_key_data(x, impl=i) for x, i in zip(xs, impls, strict=True)]
+
+
 def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callable[..., object] | None:
     """``fun`` compiled for arguments shaped as ``args``, as ``call(*args) ->
     fun(*args)`` (``call()``: on ``args`` themselves), through a traced program
@@ -274,11 +279,7 @@ def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tupl
         box = {}
 
         def flat(*xs):
-            xs = [
-                x if i is None else jax.random.wrap_key_data(x, impl=i)
-                for x, i in zip(xs, impls, strict=True)
-            ]
-            ys, box["tree"] = jax.tree.flatten(fun(*jax.tree.unflatten(treedef, xs)))
+            ys, box["tree"] = jax.tree.flatten(fun(*jax.tree.unflatten(treedef, _wrapped(xs, impls))))
             return ys
 
         specs = [jax.ShapeDtypeStruct(*_aval(x)) for x in raw]

@@ -143,8 +143,9 @@ class VisionSettings(NamedTuple):
         """Whether the law runs the depth solver (``depth_sources``)."""
         if self.depth_sources is None:
             return True
-        bad = [s for s in self.depth_sources if s not in DEPTH_SOURCES]
-        if bad or not isinstance(self.depth_sources, tuple):
+        if not isinstance(self.depth_sources, tuple) or any(
+            s not in DEPTH_SOURCES for s in self.depth_sources
+        ):
             raise ValueError(
                 f"VisionSettings.depth_sources: a tuple of {DEPTH_SOURCES} or None, got {self.depth_sources!r}"
             )
