@@ -683,7 +683,8 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) > 3 and sys.argv[1] == "--worker" and sys.argv[3] == "--":
-        from jaxservo.cli import exit_now
+        from jaxservo.cli import exit_now, start_process
 
-        exit_now(worker(sys.argv[2], sys.argv[4:]))  # as the jaxservo executable ends
+        start_process()  # as the jaxservo executable starts
+        exit_now(worker(sys.argv[2], sys.argv[4:]))  # and ends
     sys.exit(main())

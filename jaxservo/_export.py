@@ -218,6 +218,16 @@ def _wrapped(xs: list, impls: list) -> list:
     return [x if i is None else jax.random.wrap_key_data(x, impl=i) for x, i in zip(xs, impls, strict=True)]
 
 
+def _kept_key(kind: str, args: tuple, parts: tuple):
+    """``(entry path or None, raw leaves, key impls, avals, treedef)`` of
+    :func:`kept_program`'s program for ``args``."""
+    leaves, treedef = jax.tree.flatten(args)
+    raw, impls = _raw(leaves)
+    avals = [_aval(x) for x in raw]
+    in_key = json.dumps(_tree_json(treedef, _meta_key), sort_keys=True)
+    return _export_path(kind, (in_key, avals, [str(i) for i in impls], *parts)), raw, impls, avals, treedef
+
+
 def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callable[..., object] | None:
     """``fun`` compiled for arguments shaped as ``args``, as ``call(*args) ->
     fun(*args)`` (``call()``: on ``args`` themselves), through a traced program
@@ -238,12 +248,8 @@ def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callabl
     entry failing a check is deleted and ignored. Every process runs the
     deserialized program, so the results are the same. ``call`` raises
     ``ValueError`` for arguments of another tree, shapes or dtypes."""
-    leaves, treedef = jax.tree.flatten(args)
     try:
-        raw, impls = _raw(leaves)
-        avals = [_aval(x) for x in raw]
-        in_key = json.dumps(_tree_json(treedef, _meta_key), sort_keys=True)
-        path = _export_path(kind, (in_key, avals, [str(i) for i in impls], *parts))
+        path, raw, impls, avals, treedef = _kept_key(kind, args, parts)
         if path is None:
             return None
         if path not in _KEPT:  # not compiled in this process yet
@@ -290,6 +296,92 @@ def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tupl
     if len(exported.out_avals) != out_tree.num_leaves:
         raise ValueError("an output tree that does not match the program")
     return jax.jit(exported.call).lower(*raw).compile(), out_tree
+
+
+#: The first bytes of a file of :func:`kept_outputs` (its format's version).
+_OUTPUTS_MAGIC = b"jaxservo-outputs 1\n"
+
+
+def kept_outputs(kind: str, fun: Callable, args: tuple, parts: tuple):
+    """``fun(*args)`` as NumPy arrays, remembered next to its kept program
+    (:func:`kept_program`): for a small program whose results a later process
+    needs again (``jaxservo run``'s setup: the inverse kinematics of the
+    config's poses), so that it loads neither the program nor its executable.
+    None when nothing can be kept (the caller then runs its jitted function).
+
+    The file is named by the kept program's entry, the values of every argument
+    (their bytes) and the CPU (:func:`jaxservo._checked.machine`: results may
+    differ in the last bits between CPUs); it holds a checksummed header, the
+    output tree as restricted JSON (:func:`_tree_from_json`) and the arrays as
+    an ``.npz`` read without pickle. Written once by the process that computed
+    the values, from the kept program's own results; a file failing a check is
+    deleted and the values computed again."""
+    from jaxservo._checked import machine
+
+    try:
+        path, raw, impls, _, _ = _kept_key(kind, args, parts)
+        if path is None:
+            return None
+        h = hashlib.sha256(_OUTPUTS_MAGIC + machine().encode())
+        for x in raw:
+            a = np.ascontiguousarray(np.asarray(x))
+            h.update(repr((a.dtype.str, a.shape)).encode() + a.tobytes())
+        out_path = path.with_name(f"{path.stem}-{h.hexdigest()[:32]}.out")
+    except Exception:  # noqa: BLE001 (no cache or no key: the caller's jit)
+        return None
+    if out_path.is_file():
+        try:
+            return _read_outputs(out_path)
+        except Exception:  # noqa: BLE001 (corrupt, truncated, foreign)
+            out_path.unlink(missing_ok=True)
+    run = kept_program(kind, fun, args, parts)
+    if run is None:
+        return None
+    out = jax.device_get(run())
+    try:
+        _write_outputs(out_path, out)
+    except Exception:  # noqa: BLE001 (an unwritable cache: computed again next time)
+        pass
+    return out
+
+
+def _write_outputs(path: Path, out) -> None:
+    import io
+
+    leaves, treedef = jax.tree.flatten(out)
+    buf = io.BytesIO()
+    np.savez(buf, **{f"a{i}": np.asarray(x) for i, x in enumerate(leaves)})
+    tree = json.dumps(_tree_json(treedef), separators=(",", ":")).encode()
+    body = tree + buf.getvalue()
+    header = (
+        _OUTPUTS_MAGIC
+        + _EXPORT_LENGTHS.pack(len(tree), len(body) - len(tree))
+        + hashlib.sha256(body).digest()
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_bytes(header + body)
+    tmp.replace(path)
+
+
+def _read_outputs(path: Path):
+    """The tree of NumPy arrays of a file of :func:`kept_outputs`; anything else raises."""
+    import io
+
+    data = path.read_bytes()
+    n0, n1 = len(_OUTPUTS_MAGIC), len(_OUTPUTS_MAGIC) + _EXPORT_LENGTHS.size
+    if not data.startswith(_OUTPUTS_MAGIC) or len(data) < n1 + 32:
+        raise ValueError("not an outputs file")
+    n_tree, n_arrays = _EXPORT_LENGTHS.unpack(data[n0:n1])
+    digest, body = data[n1 : n1 + 32], data[n1 + 32 :]
+    if len(body) != n_tree + n_arrays or hashlib.sha256(body).digest() != digest:
+        raise ValueError("a corrupt outputs file")
+    treedef = _tree_from_json(json.loads(body[:n_tree].decode()))
+    with np.load(io.BytesIO(body[n_tree:]), allow_pickle=False) as z:
+        if sorted(z.files) != sorted(f"a{i}" for i in range(treedef.num_leaves)):
+            raise ValueError("arrays that do not match the tree")
+        leaves = [z[f"a{i}"] for i in range(treedef.num_leaves)]
+    return jax.tree.unflatten(treedef, leaves)
 
 
 class KeptJit:

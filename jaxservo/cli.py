@@ -65,7 +65,9 @@ class _Job:
     config: type
     run: Callable[[Any, Path, argparse.Namespace], dict]
     dtype: Callable[[Any], str] = lambda cfg: "float64"
-    preflight: Callable[[Any], None] = lambda cfg: None
+    # The derived checks (JAX and MuJoCo): None for none. Once passed, remembered
+    # for the same inputs (jaxservo._checked) and skipped, JAX-free.
+    preflight: Callable[[Any], None] | None = None
     # True: ``out`` already holds this config's finished result, whose derived
     # checks passed when it ran (the preflight is skipped: a re-merge is fast).
     finished: Callable[[Any, Path], bool] = lambda cfg, out: False
@@ -320,14 +322,24 @@ def _drive(job: _Job, args) -> int:
     )
     # The folder is checked before the (slower) scenario checks, and again when claimed.
     io.check_folder(out, job.name, resumable=job.resumable, force=args.force)
+    from jaxservo import _checked
+
+    record, preflight = None, job.preflight is not None and not job.finished(cfg, out)
+    if preflight:
+        record = _checked.record_path(job.name, cfgmod.to_dict(cfg), job.dtype(cfg), _host_devices(args))
+        preflight = not _checked.passed(record)  # passed before on the same inputs: skipped
+    if args.check and not preflight and not getattr(args, "coordinator", None):
+        print(f"{source}: a valid {job.name} config; {out} can take its results")
+        return 0
     # Only now JAX: the checks above import neither it nor MuJoCo nor OpenCV.
     from jaxservo.runtime import configure_jax
 
     configure_jax(job.dtype(cfg), _host_devices(args))
     pid = _distributed(args)
     try:
-        if not job.finished(cfg, out):
+        if preflight:
             job.preflight(cfg)
+            _checked.remember(record)
     except cfgmod.ConfigError as e:
         raise e.at(source) from None
     if args.check:
@@ -500,12 +512,30 @@ def main(argv: list[str] | None = None) -> int:
         return _main(argv)
 
 
+#: Python's cyclic garbage collector in the ``jaxservo`` executable: a young
+#: generation of 50,000 objects instead of 700 (then 20 and 10 collections per
+#: older one, as by default). JAX's import and the loading of a program allocate
+#: millions of objects that live to the end of the process; with the default
+#: thresholds collecting them took 0.6 s of a warm ``jaxservo run`` (0.19 s now,
+#: the same peak memory).
+GC_THRESHOLDS = (50_000, 20, 10)
+
+
+def start_process() -> None:
+    """Process settings of the ``jaxservo`` executable (:data:`GC_THRESHOLDS`);
+    the library and :func:`main` change none."""
+    import gc
+
+    gc.set_threshold(*GC_THRESHOLDS)
+
+
 def console() -> None:
-    """The ``jaxservo`` executable: :func:`main`, then the exit handlers and a
-    direct exit with its status. Skipped: only the interpreter's teardown of
-    its modules (about 0.5 s once JAX has run: the freeing of XLA's executables
-    and threads); every file is closed and written by then. An uncaught
-    exception propagates as usual."""
+    """The ``jaxservo`` executable: :func:`start_process`, :func:`main`, then the
+    exit handlers and a direct exit with its status. Skipped: only the
+    interpreter's teardown of its modules (about 0.5 s once JAX has run: the
+    freeing of XLA's executables and threads); every file is closed and written
+    by then. An uncaught exception propagates as usual."""
+    start_process()
     exit_now(main())
 
 

@@ -14,6 +14,23 @@ XLA_CPU_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 DEFAULT_CACHE = "~/.cache/jaxservo/jax"
 
 
+def default_cache_dir() -> str:
+    """The persistent cache's folder: ``$JAXSERVO_JAX_CACHE``, else :data:`DEFAULT_CACHE`
+    (expanded). JAX-free: the CLI's remembered checks live there too."""
+    return os.environ.get("JAXSERVO_JAX_CACHE") or os.path.expanduser(DEFAULT_CACHE)
+
+
+def xla_flags(host_devices: int | None = None) -> str:
+    """``XLA_FLAGS`` as :func:`configure_jax` sets it: the environment's, with
+    :data:`XLA_CPU_FLAGS` (unless it sets that flag) and the host device count."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        flags = (flags + " " + XLA_CPU_FLAGS).strip()
+    if host_devices and "xla_force_host_platform_device_count" not in flags:
+        flags += f" --xla_force_host_platform_device_count={host_devices}"
+    return flags
+
+
 def configure_jax(
     dtype: str = "float64",
     host_devices: int | None = None,
@@ -33,15 +50,9 @@ def configure_jax(
       ``min_compile_time_s`` seconds (a lower threshold caches more programs,
       in more files: the tests use 0.2 s).
     """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        flags = (flags + " " + XLA_CPU_FLAGS).strip()
-    if host_devices and "xla_force_host_platform_device_count" not in flags:
-        flags += f" --xla_force_host_platform_device_count={host_devices}"
-    os.environ["XLA_FLAGS"] = flags
+    os.environ["XLA_FLAGS"] = xla_flags(host_devices)
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
-    cache = cache_dir or os.environ.get("JAXSERVO_JAX_CACHE", os.path.expanduser(DEFAULT_CACHE))
-    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_compilation_cache_dir", cache_dir or default_cache_dir())
     jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo._chunks import map_chunks, n_chunks
-from jaxservo._export import kept_program
+from jaxservo._export import kept_outputs, kept_program
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
 from jaxservo.config import ConfigError, Note
@@ -193,8 +193,11 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         np.int32(2),  # solves: both poses (a traced count: see _setup)
     )
     static = dict(target=cfg.target, rounding=bool(cfg.rounding))
-    run = kept_program("setup", lambda *a: setup_program()(*a, **static), args, tuple(static.items()))
-    out = jax.device_get(run() if run is not None else setup_program()(*args, **static))
+    # Remembered for the same arguments (jaxservo._export.kept_outputs): a warm
+    # process loads neither the program nor its executable.
+    out = kept_outputs("setup", lambda *a: setup_program()(*a, **static), args, tuple(static.items()))
+    if out is None:
+        out = jax.device_get(setup_program()(*args, **static))
     if not out["ok"][0]:
         raise ConfigError(
             DESIRED_POSE_FIELDS,
