@@ -193,8 +193,9 @@ def _write_export(path: Path, blob: bytes, out_tree) -> None:
     tmp.replace(path)
 
 
-#: The programs :func:`kept_program` compiled in this process, by file.
-_KEPT: dict[Path, tuple] = {}
+#: The programs :func:`kept_program` compiled in this process, by file and by
+#: the devices of the arguments (one executable per device).
+_KEPT: dict[Path, dict[tuple, tuple]] = {}
 
 
 def _is_key(x) -> bool:
@@ -216,6 +217,16 @@ def _raw(leaves: list) -> tuple[list, list]:
 def _wrapped(xs: list, impls: list) -> list:
     """The inverse of :func:`_raw`: key data wrapped again as keys where ``impls`` names one."""
     return [x if i is None else jax.random.wrap_key_data(x, impl=i) for x, i in zip(xs, impls, strict=True)]
+
+
+def _devices(raw: list) -> tuple:
+    """The ids of the devices the committed JAX arrays among ``raw`` live on
+    (empty: host values, placed on the default device)."""
+    ids = set()
+    for x in raw:
+        if isinstance(x, jax.Array) and getattr(x, "committed", False):
+            ids.update(d.id for d in x.devices())
+    return tuple(sorted(ids))
 
 
 def _kept_key(kind: str, args: tuple, parts: tuple):
@@ -252,11 +263,13 @@ def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callabl
         path, raw, impls, avals, treedef = _kept_key(kind, args, parts)
         if path is None:
             return None
-        if path not in _KEPT:  # not compiled in this process yet
-            _KEPT[path] = _compile(path, fun, raw, impls, treedef)
+        devices = _devices(raw)
+        compiled = _KEPT.setdefault(path, {})
+        if devices not in compiled:  # not compiled in this process for these devices yet
+            compiled[devices] = _compile(path, fun, raw, impls, treedef)
     except Exception:  # noqa: BLE001 (no cache, or a stale or unreadable entry: the caller's jit)
         return None
-    c, out_tree = _KEPT[path]
+    c, out_tree = compiled[devices]
 
     def call(*new):
         xs = raw
@@ -268,7 +281,7 @@ def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callabl
                 raise ValueError(f"{kind}: arguments of another tree or shapes than the kept program's")
         return jax.tree.unflatten(out_tree, c(*xs))
 
-    call.path = path  # the entry (one per program)
+    call.path, call.devices = path, devices  # the entry (one per program) and its executable's devices
     return call
 
 
@@ -406,7 +419,7 @@ class KeptJit:
         loaded), as a function of such arguments; nothing runs."""
         run = kept_program(self.kind, self.fun, args, self.parts) if self.keep else None
         if run is not None:
-            self._kept.add(run.path)
+            self._kept.add((run.path, run.devices))
             return run
         leaves, treedef = jax.tree.flatten(args)
         key = (treedef, tuple(_aval(x) for x in leaves))

@@ -43,6 +43,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxservo import config as cfgmod
 from jaxservo import gsa, io
+from jaxservo._export import KeptJit
 from jaxservo.io import atomic_open, atomic_write_text, write_json
 from jaxservo.scenario import build_scenario
 from jaxservo.stats import (  # wilson_interval: re-exported for callers
@@ -80,7 +81,8 @@ def _compiled(cfg: StudyConfig):
     def chunk(sc, conds, idx):
         return jax.vmap(lambda i: episode_metrics(cfg, sc, conds, i))(idx)
 
-    return jax.jit(chunk)
+    # Kept traced (jaxservo._export): a resumed study traces nothing again.
+    return KeptJit("study-chunk", chunk, (json.dumps(cfgmod.to_dict(cfg), sort_keys=True),))
 
 
 def setup(cfg: StudyConfig):
