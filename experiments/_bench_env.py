@@ -3,8 +3,9 @@ measured on, and how long its compile took, cold and warm.
 
 - :func:`environment` -> the ``"environment"`` block every benchmark JSON
   carries: Python, jax, jaxlib, numpy, OpenCV and PoseLib versions (``None``
-  when not installed), the platform, the CPU model and SIMD extensions
-  (``/proc/cpuinfo``; ``cpu_avx512``: whether it has AVX-512F), the core
+  when not installed), the platform, the CPU model, family and model numbers
+  (``cpu_family_model``) and SIMD extensions (``/proc/cpuinfo``;
+  ``cpu_avx512``: whether it has AVX-512F), the core
   counts, the machine load (``os.getloadavg()``) at the start and the end
   of the run, the ``XLA_FLAGS`` in effect and the date (UTC). Call it once at the start and
   once at the end with the start's block: ``env = environment()`` ... ``env =
@@ -81,6 +82,25 @@ def cpu_model() -> str | None:
     return platform.processor() or None
 
 
+def cpu_family_model() -> str | None:
+    """``"family F model M"`` from ``/proc/cpuinfo`` (x86: the CPU's generation,
+    e.g. AMD family 23 model 49 is Zen 2, family 26 is Zen 5); None elsewhere."""
+    got = {}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("cpu family", "model") and key.strip() not in got:
+                    got[key.strip()] = value.strip()
+                if not line.strip():
+                    break
+    except OSError:
+        return None
+    if "cpu family" not in got or "model" not in got:
+        return None
+    return f"family {got['cpu family']} model {got['model']}"
+
+
 def cpu_simd() -> list[str]:
     """The SIMD extensions in ``/proc/cpuinfo``'s flags that XLA's CPU code can use."""
     try:
@@ -116,6 +136,7 @@ def environment(started: dict | None = None) -> dict[str, Any]:
         "platform": platform.platform(),
         "machine": platform.machine(),
         "cpu_model": cpu_model(),
+        "cpu_family_model": cpu_family_model(),
         "cpu_simd": cpu_simd(),
         "cpu_avx512": "avx512f" in cpu_simd(),
         "cpu_count": os.cpu_count(),

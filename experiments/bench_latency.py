@@ -38,11 +38,13 @@ Cases (``--cases``: names or groups, comma-separated; default all):
 - ``calibrate``: ``jaxservo calibrate`` (built-in default).
 
 ``--repeat N`` runs each ``refuse-*`` and ``check-*`` case N times cold and N
-times warm (each cold run on its own empty cache): ``wall_s`` is then the
-median, ``wall_s_min`` the fastest, ``wall_s_all`` every run, and the other
-fields are the median run's.
+times warm (each cold run on its own empty cache), ``--repeat-jobs N`` every
+other case (a shared machine's noise: the same warm ``jaxservo run`` took
+5.1-8.5 s from one run to the next): ``wall_s`` is then the median,
+``wall_s_min`` the fastest, ``wall_s_all`` every run, and the other fields are
+the median run's.
 
-  python experiments/bench_latency.py [--cases refuse,check,study] [--repeat 5] [--out docs/bench/latency.json]
+  python experiments/bench_latency.py [--cases refuse,check,study] [--repeat 5] [--repeat-jobs 3] [--out docs/bench/latency.json]
 
 The JSON (written after every case, so an interrupted run keeps what it measured;
 experiments/speed_table.py renders it)::
@@ -563,10 +565,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--repeat", type=int, default=1, help="runs of each refuse-* / check-* case, cold and warm"
     )
+    ap.add_argument("--repeat-jobs", type=int, default=1, help="runs of each other case, cold and warm")
     ap.add_argument("--keep", action="store_true", help="keep the work folders (printed) and the logs")
     args = ap.parse_args(argv)
-    if args.repeat < 1:
-        ap.error("--repeat must be at least 1")
+    if args.repeat < 1 or args.repeat_jobs < 1:
+        ap.error("--repeat and --repeat-jobs must be at least 1")
     all_cases = cases()
     chosen = select(args.cases, all_cases)
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -592,6 +595,7 @@ def main(argv: list[str] | None = None) -> int:
             "(its hit), each in a new process",
             "unit": "s",
             "repeat": args.repeat,
+            "repeat_jobs": args.repeat_jobs,
             "git": git,
             "environment": environment(started),
             "cases": rows,
@@ -611,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
         for case in chosen:
             work = os.path.join(root, case.name)
             os.makedirs(work)
-            n = args.repeat if case.group in REPEATED else 1
+            n = args.repeat if case.group in REPEATED else args.repeat_jobs
             if case.prepare == "study" and not study_state:
                 print("  (study_resume: running the study first, unrecorded)", flush=True)
                 prep = next(c for c in all_cases if c.name == "study")

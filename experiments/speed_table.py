@@ -442,8 +442,10 @@ def machine_line(doc: Doc) -> str:
     simd = soft(*e, "cpu_simd", kind=list)
     if avx512 is None and simd is not None:
         avx512 = "avx512f" in simd
-    if avx512 is not None:
-        first += " (AVX-512)" if avx512 else " (no AVX-512)"
+    gen = soft(*e, "cpu_family_model", kind=str)
+    inside = [x for x in (gen, None if avx512 is None else ("AVX-512" if avx512 else "no AVX-512")) if x]
+    if inside:
+        first += f" ({', '.join(inside)})"
     cores, avail = soft(*e, "cpu_count", kind=int), soft(*e, "cpus_available", kind=int)
     if cores is not None:
         first += f", {cores} cores"
@@ -751,15 +753,17 @@ def read_latency(doc: Doc) -> LatencyTable:
             commit = doc.string(*p, "git", "commit")
             if commit != top:
                 later.setdefault(commit[:7], []).append(case)
-    repeat = doc.integer("repeat", required=False)
     notes = [
         "Cold: a new process on an empty persistent compilation cache; warm: a new process on the cache "
         "the cold one filled. Wall: from the process's spawn to its exit (the interpreter, the imports and "
         "the command); programs: those compiled, or loaded from the persistent cache on a hit; trace / "
         "lower / XLA: seconds summed over them (a hit's load counts as XLA)."
     ]
-    if repeat is not None and repeat > 1:
-        notes.append(f"Cases run {repeat} times show the median wall time (and the fastest).")
+    if any((r["runs"] or 1) > 1 for row in rows for r in row[3:]):
+        notes.append(
+            "A wall time with a (min) is the median of the case's runs (each cold one on its own empty cache),"
+            " with the fastest."
+        )
     if changed:
         notes.append(f"jaxservo's sources changed during {', '.join(changed)}: cold and warm not comparable.")
     at = f" (the rest at {top[:7]})" if top else ""

@@ -457,7 +457,7 @@ def test_latency_table_shows_the_json_numbers(tmp_path):
             float(st_mod.fmt_s(r[k])) for k in ("trace_s", "lower_s", "xla_s")
         ]
     assert cells[7] == f"{cold['cache_hits']} / {warm['cache_hits']}"
-    assert "Cases run 3 times show the median wall time (and the fastest)." in out
+    assert "A wall time with a (min) is the median of the case's runs" in out
     assert "sources changed during refuse-run: cold and warm not comparable." in out
     machine = next(line for line in out.splitlines() if line.startswith("Machine:"))
     assert machine.startswith("Machine: Test CPU \\| 3 GHz (AVX-512), 2 cores")
