@@ -395,8 +395,11 @@ def cases() -> list[Case]:
             )
         )
 
-    def study_argv(w, p, i):
-        return ["study", _write(w, "study.yaml", STUDY_YAML), "--no-progress", "--out", _out(w, p, 0)]
+    def study_argv(w, p, i):  # a new folder per run
+        return ["study", _write(w, "study.yaml", STUDY_YAML), "--no-progress", "--out", _out(w, p, i)]
+
+    def resume_argv(w, p, i):  # the study's first cold / warm folder, every run
+        return study_argv(w, p, 0)
 
     out.append(
         Case(
@@ -408,7 +411,7 @@ def cases() -> list[Case]:
             "study_resume",
             "study_resume",
             "the same jaxservo study again on its finished folder (re-merge)",
-            study_argv,
+            resume_argv,
             prepare="study",
         )
     )
