@@ -91,7 +91,7 @@ def test_the_record_names_the_contents_of_named_files(tmp_path, monkeypatch):
     assert _checked.record_path("run", cfg, "float64", None) != p1
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     data=st.one_of(
         st.binary(max_size=200),

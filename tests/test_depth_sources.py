@@ -39,6 +39,7 @@ def _frames(law):
     return jax.jit(jax.vmap(two))
 
 
+@pytest.mark.tier2  # two compiles of the law (34 s cold)
 def test_undeclared_sources_run_no_solver_and_change_no_twist():
     batch = _episodes(jnp.float64)
     used = np.asarray(batch.depth_source) != ibvs.source_index("estimated")
