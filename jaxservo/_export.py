@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 import hashlib
 import importlib
 import json
@@ -25,20 +24,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
-
-@functools.cache
-def _sources_digest() -> bytes:
-    """sha256 of this package's sources (read once per process)."""
-    h = hashlib.sha256()
-    for src in sorted(Path(__file__).parent.rglob("*.py")):
-        h.update(src.name.encode() + src.read_bytes())
-    return h.digest()
+from jaxservo._checked import machine, package_digest
 
 
 def _export_path(kind: str, parts: tuple) -> Path | None:
     """Where :func:`kept_program` keeps a traced program: in the persistent
     compilation cache's folder (None when none is configured), named by a hash of
-    ``parts`` (their reprs), this package's sources, the entry format, the
+    ``parts`` (their reprs), this package's files
+    (:func:`jaxservo._checked.package_digest`), the entry format, the
     versions of JAX, jaxlib and MuJoCo and the JAX options that change tracing."""
     root = jax.config.jax_compilation_cache_dir
     if not root:
@@ -47,7 +40,7 @@ def _export_path(kind: str, parts: tuple) -> Path | None:
     import mujoco
 
     h = hashlib.sha256(_EXPORT_MAGIC)
-    h.update(_sources_digest())
+    h.update(package_digest())
     opts = sorted((k, repr(v)) for k, v in jax.config.values.items() if "cache" not in k and "log" not in k)
     h.update(repr((jax.__version__, jaxlib.__version__, mujoco.__version__, opts)).encode())
     for part in parts:
@@ -167,30 +160,38 @@ def _tree_from_json(node):
     return treedef
 
 
+def _write_entry(path: Path, magic: bytes, tree, payload: bytes) -> None:
+    """Write a kept file (atomically: a temporary file renamed): ``magic``, the
+    lengths of the tree's JSON and of ``payload``, the sha256 of both, then both.
+    ``tree``: a treedef, written as :func:`_tree_json`."""
+    tree_json = json.dumps(_tree_json(tree), separators=(",", ":")).encode()
+    body = tree_json + bytes(payload)
+    header = magic + _EXPORT_LENGTHS.pack(len(tree_json), len(payload)) + hashlib.sha256(body).digest()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_bytes(header + body)
+    tmp.replace(path)
+
+
+def _read_entry(path: Path, magic: bytes):
+    """``(treedef, payload)`` of a file of :func:`_write_entry` with ``magic``; a
+    file that is not one (corrupt, truncated, foreign) raises."""
+    data = path.read_bytes()
+    n0, n1 = len(magic), len(magic) + _EXPORT_LENGTHS.size
+    if not data.startswith(magic) or len(data) < n1 + 32:
+        raise ValueError("not a kept file")
+    n_tree, n_payload = _EXPORT_LENGTHS.unpack(data[n0:n1])
+    digest, body = data[n1 : n1 + 32], data[n1 + 32 :]
+    if len(body) != n_tree + n_payload or hashlib.sha256(body).digest() != digest:
+        raise ValueError("a corrupt kept file")
+    return _tree_from_json(json.loads(body[:n_tree].decode())), body[n_tree:]
+
+
 def _read_export(path: Path):
     """``(Exported, output treedef)`` of an entry of :func:`kept_program`;
     a file that is not one (corrupt, truncated, foreign) raises."""
-    data = path.read_bytes()
-    n0, n1 = len(_EXPORT_MAGIC), len(_EXPORT_MAGIC) + _EXPORT_LENGTHS.size
-    if not data.startswith(_EXPORT_MAGIC) or len(data) < n1 + 32:
-        raise ValueError("not an export entry")
-    n_tree, n_blob = _EXPORT_LENGTHS.unpack(data[n0:n1])
-    digest, body = data[n1 : n1 + 32], data[n1 + 32 :]
-    if len(body) != n_tree + n_blob or hashlib.sha256(body).digest() != digest:
-        raise ValueError("a corrupt export entry")
-    out_tree = _tree_from_json(json.loads(body[:n_tree].decode()))
-    return jax.export.deserialize(bytearray(body[n_tree:])), out_tree
-
-
-def _write_export(path: Path, blob: bytes, out_tree) -> None:
-    """Write an entry (atomically: a temporary file renamed)."""
-    tree = json.dumps(_tree_json(out_tree), separators=(",", ":")).encode()
-    body = tree + bytes(blob)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    header = _EXPORT_MAGIC + _EXPORT_LENGTHS.pack(len(tree), len(blob)) + hashlib.sha256(body).digest()
-    tmp.write_bytes(header + body)
-    tmp.replace(path)
+    out_tree, blob = _read_entry(path, _EXPORT_MAGIC)
+    return jax.export.deserialize(bytearray(blob)), out_tree
 
 
 #: The programs :func:`kept_program` compiled in this process, by file and by
@@ -304,7 +305,7 @@ def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tupl
         specs = [jax.ShapeDtypeStruct(*_aval(x)) for x in raw]
         blob = jax.export.export(jax.jit(flat))(*specs).serialize()
         out_tree = box["tree"]
-        _write_export(path, blob, out_tree)
+        _write_entry(path, _EXPORT_MAGIC, out_tree, blob)
         exported = jax.export.deserialize(blob)
     if len(exported.out_avals) != out_tree.num_leaves:
         raise ValueError("an output tree that does not match the program")
@@ -329,8 +330,6 @@ def kept_outputs(kind: str, fun: Callable, args: tuple, parts: tuple):
     an ``.npz`` read without pickle. Written once by the process that computed
     the values, from the kept program's own results; a file failing a check is
     deleted and the values computed again."""
-    from jaxservo._checked import machine
-
     try:
         path, raw, impls, _, _ = _kept_key(kind, args, parts)
         if path is None:
@@ -364,33 +363,15 @@ def _write_outputs(path: Path, out) -> None:
     leaves, treedef = jax.tree.flatten(out)
     buf = io.BytesIO()
     np.savez(buf, **{f"a{i}": np.asarray(x) for i, x in enumerate(leaves)})
-    tree = json.dumps(_tree_json(treedef), separators=(",", ":")).encode()
-    body = tree + buf.getvalue()
-    header = (
-        _OUTPUTS_MAGIC
-        + _EXPORT_LENGTHS.pack(len(tree), len(body) - len(tree))
-        + hashlib.sha256(body).digest()
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_bytes(header + body)
-    tmp.replace(path)
+    _write_entry(path, _OUTPUTS_MAGIC, treedef, buf.getvalue())
 
 
 def _read_outputs(path: Path):
     """The tree of NumPy arrays of a file of :func:`kept_outputs`; anything else raises."""
     import io
 
-    data = path.read_bytes()
-    n0, n1 = len(_OUTPUTS_MAGIC), len(_OUTPUTS_MAGIC) + _EXPORT_LENGTHS.size
-    if not data.startswith(_OUTPUTS_MAGIC) or len(data) < n1 + 32:
-        raise ValueError("not an outputs file")
-    n_tree, n_arrays = _EXPORT_LENGTHS.unpack(data[n0:n1])
-    digest, body = data[n1 : n1 + 32], data[n1 + 32 :]
-    if len(body) != n_tree + n_arrays or hashlib.sha256(body).digest() != digest:
-        raise ValueError("a corrupt outputs file")
-    treedef = _tree_from_json(json.loads(body[:n_tree].decode()))
-    with np.load(io.BytesIO(body[n_tree:]), allow_pickle=False) as z:
+    treedef, arrays = _read_entry(path, _OUTPUTS_MAGIC)
+    with np.load(io.BytesIO(arrays), allow_pickle=False) as z:
         if sorted(z.files) != sorted(f"a{i}" for i in range(treedef.num_leaves)):
             raise ValueError("arrays that do not match the tree")
         leaves = [z[f"a{i}"] for i in range(treedef.num_leaves)]

@@ -18,38 +18,17 @@ from hypothesis import strategies as st
 from jaxservo import _checked, cli
 from jaxservo import config as cfgmod
 from jaxservo.scenario_config import RunConfig
+from tests.test_fail_safe import _get, _paths
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = cfgmod.to_dict(RunConfig())
-
-
-def _numbers(tree, prefix=()):
-    """Paths of every number (not a bool) in a plain-data config."""
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            yield from _numbers(v, (*prefix, k))
-    elif isinstance(tree, list):
-        for i, v in enumerate(tree):
-            yield from _numbers(v, (*prefix, i))
-    elif isinstance(tree, int | float) and not isinstance(tree, bool):
-        yield prefix
-
-
-NUMBERS = list(_numbers(BASE))
+#: Paths of every number (not a bool) of the default config.
+NUMBERS = [p for p, v in _paths(BASE) if isinstance(v, int | float) and not isinstance(v, bool)]
 
 
 def _set(tree, path, value):
     tree = copy.deepcopy(tree)
-    node = tree
-    for k in path[:-1]:
-        node = node[k]
-    node[path[-1]] = value
-    return tree
-
-
-def _get(tree, path):
-    for k in path:
-        tree = tree[k]
+    _get(tree, path[:-1])[path[-1]] = value
     return tree
 
 
