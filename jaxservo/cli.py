@@ -328,8 +328,9 @@ def _drive(job: _Job, args) -> int:
     if preflight:
         record = _checked.record_path(job.name, cfgmod.to_dict(cfg), job.dtype(cfg), _host_devices(args))
         preflight = not _checked.passed(record)  # passed before on the same inputs: skipped
+    valid = f"{source}: a valid {job.name} config; {out} can take its results"
     if args.check and not preflight and not getattr(args, "coordinator", None):
-        print(f"{source}: a valid {job.name} config; {out} can take its results")
+        print(valid)
         return 0
     # Only now JAX: the checks above import neither it nor MuJoCo nor OpenCV.
     from jaxservo.runtime import configure_jax
@@ -343,7 +344,7 @@ def _drive(job: _Job, args) -> int:
     except cfgmod.ConfigError as e:
         raise e.at(source) from None
     if args.check:
-        print(f"{source}: a valid {job.name} config; {out} can take its results")
+        print(valid)
         return 0
     print(f"{job.name}: writing to {out}" + (" (run again to resume)" if job.resumable else ""), flush=True)
     args._out = out
