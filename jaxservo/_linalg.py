@@ -106,31 +106,42 @@ def svd_small(A: Array, *, sweeps: int | None = None) -> tuple[Array, Array, Arr
     if sweeps is None:
         sweeps = 6 if dtype == jnp.float64 else 5
     tiny = jnp.finfo(dtype).tiny
-    pairs = [(p, q) for p in range(n - 1) for q in range(p + 1, n)]
+    pairs = jnp.asarray([(p, q) for p in range(n - 1) for q in range(p + 1, n)], jnp.int32)
 
-    def rotate(carry, _):
+    def column(X, j):
+        return jax.lax.dynamic_index_in_dim(X, j, axis=1, keepdims=False)
+
+    def put(X, j, x):
+        return jax.lax.dynamic_update_index_in_dim(X, x, j, axis=1)
+
+    def rotate(carry, pq):
+        # One rotation per column pair, a scan over the pairs (one copy of the
+        # arithmetic in the program, not n (n - 1) / 2).
         U, V = carry
-        for p, q in pairs:
-            up, uq = U[:, p], U[:, q]
-            alpha, beta, gamma = jnp.sum(up * up), jnp.sum(uq * uq), jnp.sum(up * uq)
-            d = beta - alpha
-            # t = tan of the rotation that zeroes gamma, the smaller root; no
-            # division by gamma, and guarded where d = gamma = 0 (nothing to do).
-            r2 = d * d + 4.0 * gamma * gamma
-            live = r2 > tiny
-            r = jnp.sqrt(jnp.where(live, r2, 1.0))
-            sgn = jnp.where(d >= 0, 1.0, -1.0).astype(dtype)
-            den = jnp.abs(d) + r
-            t = jnp.where(live, 2.0 * gamma * sgn / jnp.where(live, den, 1.0), 0.0)
-            c = 1.0 / jnp.sqrt(1.0 + t * t)
-            s = c * t
-            U = U.at[:, p].set(c * up - s * uq).at[:, q].set(s * up + c * uq)
-            vp, vq = V[:, p], V[:, q]
-            V = V.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
+        p, q = pq[0], pq[1]
+        up, uq = column(U, p), column(U, q)
+        alpha, beta, gamma = jnp.sum(up * up), jnp.sum(uq * uq), jnp.sum(up * uq)
+        d = beta - alpha
+        # t = tan of the rotation that zeroes gamma, the smaller root; no
+        # division by gamma, and guarded where d = gamma = 0 (nothing to do).
+        r2 = d * d + 4.0 * gamma * gamma
+        live = r2 > tiny
+        r = jnp.sqrt(jnp.where(live, r2, 1.0))
+        sgn = jnp.where(d >= 0, 1.0, -1.0).astype(dtype)
+        den = jnp.abs(d) + r
+        t = jnp.where(live, 2.0 * gamma * sgn / jnp.where(live, den, 1.0), 0.0)
+        c = 1.0 / jnp.sqrt(1.0 + t * t)
+        s = c * t
+        U = put(put(U, p, c * up - s * uq), q, s * up + c * uq)
+        vp, vq = column(V, p), column(V, q)
+        V = put(put(V, p, c * vp - s * vq), q, s * vp + c * vq)
         return (U, V), None
 
+    def sweep(carry, _):
+        return jax.lax.scan(rotate, carry, pairs)
+
     V0 = tie(jnp.eye(n, dtype=dtype), A)  # batched with A under vmap (jaxservo._scan)
-    (W, V), _ = jax.lax.scan(rotate, (A, V0), None, length=sweeps)
+    (W, V), _ = jax.lax.scan(sweep, (A, V0), None, length=sweeps)
     s2 = jnp.sum(W * W, axis=0)
     pos = s2 > 0
     s = jnp.sqrt(jnp.where(pos, s2, 1.0))

@@ -32,6 +32,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 from jaxservo._checks import check_shape
 from jaxservo._linalg import det_small, solve_small
+from jaxservo._scan import tie
 from jaxservo.camera import Camera, rotation_mujoco_to_camera
 from jaxservo.geometry import Cuboid, square
 from jaxservo.transforms import so3_exp, so3_log
@@ -312,17 +313,20 @@ def solve_ik(
         err = jnp.concatenate([R.T @ (t_w_c - t), so3_log(R.T @ R_w_c)])
         return err, d
 
-    def body(q, _):
+    def body(carry, i):
+        q, _ = carry
         err, d = residual(q)
         J = camera_jacobian(arm, d, arm.R_f_c, arm.t_f_c)
         # The pose error is expressed in the current camera frame, as J is.
         lam2 = 1e-6 + 1e-2 * jnp.sum(err * err)
         dq, _ = solve_small(J.T @ J + lam2 * jnp.eye(arm.nv, dtype=q.dtype), J.T @ err)
         step = jnp.minimum(1.0, 0.5 / jnp.maximum(jnp.max(jnp.abs(dq)), 1e-12))
-        return q + step * dq, None
+        # The last pass only evaluates the final error: one copy of the
+        # kinematics in the program (its HLO is most of the setup's compile).
+        return (jnp.where(i < iterations, q + step * dq, q), err), None
 
-    q, _ = jax.lax.scan(body, q_seed, None, length=iterations)
-    err, _ = residual(q)
+    err0 = tie(jnp.zeros(6, q_seed.dtype), q_seed)  # batched with the seed under vmap
+    (q, err), _ = jax.lax.scan(body, (q_seed, err0), jnp.arange(iterations + 1))
     e = jnp.sqrt(jnp.sum(err * err))
     ok = (e < tol) & jnp.all(q >= arm.q_min) & jnp.all(q <= arm.q_max)
     return q, ok, e

@@ -272,66 +272,82 @@ def rollout(
     frame_dt = n * arm.dt
     p_w = Pose(episode.R_w_o, episode.t_w_o) @ target.p_o
     keys = jax.random.split(key, frames)
-    # The loop keeps ``d`` after its position and velocity stages: each physics
-    # step is control_step then position_velocity at the new state (MuJoCo's
-    # order, the boundary moved), so a frame starts with fresh site poses and
-    # Jacobian quantities and needs no kinematics of its own.
-    d0 = position_velocity(arm, make_data(arm).replace(qpos=episode.q0))
-    m0 = arm_measure(arm, p_w, episode, d0, keys[0])
-    vs0 = vision_start(episode, settings.vision, m0.uv, m0.z_true)  # frame 0 runs the law's init
+    keys = jnp.concatenate([keys, keys[-1:]])  # the extra last pass's (unused) key
+    # One copy of MJX's position and velocity stages in the program (the
+    # rollout's HLO is mostly MJX's kinematics): pass j = 0..frames runs the
+    # physics steps that end at frame j, then frame j's law on the fresh
+    # kinematics. Each physics step is control_step then position_velocity
+    # (MuJoCo's order, the loop boundary moved); pass 0's steps skip the
+    # control step (a branch on the unbatched pass index), so they compute
+    # the initial kinematics at q0. The last pass's law is not recorded.
+    d0 = make_data(arm).replace(qpos=episode.q0)
+    n_pts = p_w.shape[0]
+    vs0 = vision_start(
+        episode, settings.vision, jnp.zeros((n_pts, 2), p_w.dtype), jnp.zeros((n_pts,), p_w.dtype)
+    )
     pi0 = pi_init(arm.nv, episode.q0.dtype)
+    zeros = jnp.zeros_like(episode.q0)
 
-    def physics(qd_ref, c: _Physics) -> _Physics:
-        d, pi, tau, excess = control_step(arm, c.d, qd_ref, episode.pi, c.pi)
+    def physics(qd_ref, first, c: _Physics) -> _Physics:
+        hold = lambda c: (c.d, c.pi, zeros, zeros)
+        advance = lambda c: control_step(arm, c.d, qd_ref, episode.pi, c.pi)
+        d, pi, tau, excess = jax.lax.cond(first, hold, advance, c)
         d = position_velocity(arm, d)
+        outside = jnp.any((d.qpos < arm.q_min) | (d.qpos > arm.q_max)) & ~first
         return _Physics(
             d=d,
             pi=pi,
             tau_peak=jnp.maximum(c.tau_peak, jnp.abs(tau)),
             n_saturated=c.n_saturated + jnp.any(excess != 0),
             excess_sq=c.excess_sq + jnp.sum((excess / arm.tau_max) ** 2) * arm.dt,
-            out_of_range=c.out_of_range | jnp.any((d.qpos < arm.q_min) | (d.qpos > arm.q_max)),
+            out_of_range=c.out_of_range | outside,
         )
 
     def frame(carry, xs):
-        d, pi, vs, flags = carry
+        d, pi, vs, flags, qd_ref = carry
         k, i = xs
+        first, last = i == 0, i == frames
+        inner = _Physics(d, pi, zeros, jnp.zeros((), jnp.int32), jnp.zeros((), zeros.dtype), flags[1])
+        inner = tie(inner, d.qpos)  # batched from the start under vmap (jaxservo._scan)
+        step = lambda c, _: (physics(qd_ref, first, c), None)  # qd_ref is held for the frame
+        c, _ = jax.lax.scan(step, inner, None, length=n)
+        d = c.d
         m = arm_measure(arm, p_w, episode, d, k)
+        # The first frame's image is also the held one (the one-frame latency).
+        held = jax.tree.map(lambda a, b: jnp.where(first, a, b), (m.uv, m.z_true), (vs.uv_held, vs.z_held))
+        vs = vs._replace(uv_held=held[0], z_held=held[1])
         J_c = camera_jacobian(arm, d, episode.R_f_c_model, episode.t_f_c_model)
         qd_ref, w, out, vs = arm_vision_step(episode, settings, vs, m.uv, m.z_true, J_c, frame_dt)
         _, t_w_f = flange_pose(arm, d)
         with mjx_scope():
             jacp, jacr = mjx.jac(arm.mjx, d, t_w_f, arm.flange_body)
         v_ee = jnp.concatenate([jacp.T @ d.qvel, jacr.T @ d.qvel])
-        zeros = jnp.zeros_like(episode.q0)
-        inner = _Physics(d, pi, zeros, jnp.zeros((), jnp.int32), jnp.zeros((), zeros.dtype), flags[1])
-        inner = tie(inner, d.qpos)  # batched from the start under vmap (jaxservo._scan)
-        step = lambda c, _: (physics(qd_ref, c), None)  # qd_ref is held for the frame
-        c, _ = jax.lax.scan(step, inner, None, length=n)
-        rec = ArmHistory(
+        rec = dict(
             **frame_record(i * frame_dt, m, out, episode.uv_star),
             v_ee=v_ee,
             p_ee=t_w_f,
             q=d.qpos,
             qd=d.qvel,
-            tau_peak=c.tau_peak,
             manipulability=w,
-            torque_excess=c.excess_sq,
         )
         flags = (
-            flags[0] | ~m.visible,
+            flags[0] | (~m.visible & ~last),
             c.out_of_range,
-            flags[2] | (w < settings.w_singular),
+            flags[2] | ((w < settings.w_singular) & ~last),
             flags[3] + c.n_saturated,
         )
-        return (c.d, c.pi, vs, flags), rec
+        # The physics statistics are those of the steps before this frame.
+        return (d, c.pi, vs, flags, qd_ref), (rec, (c.tau_peak, c.excess_sq))
 
     no = jnp.zeros((), bool)
     flags0 = (no, no, no, jnp.zeros((), jnp.int32))
     body = jax.checkpoint(frame, prevent_cse=False) if settings.remat else frame
     # Batched from the start under vmap (jaxservo._scan; vs0 is already).
-    d0, pi0, flags0 = tie((d0, pi0, flags0), episode, key)
-    (_, _, _, flags), hist = jax.lax.scan(body, (d0, pi0, vs0, flags0), (keys, jnp.arange(frames)))
+    d0, pi0, flags0, qd0 = tie((d0, pi0, flags0, zeros), episode, key)
+    carry0 = (d0, pi0, vs0, flags0, qd0)
+    (_, _, _, flags, _), (law, phys) = jax.lax.scan(body, carry0, (keys, jnp.arange(frames + 1)))
+    law = {name: x[:-1] for name, x in law.items()}
+    hist = ArmHistory(**law, tau_peak=phys[0][1:], torque_excess=phys[1][1:])
     st = settling(hist.pixel_error, settings.vision.settle_px, frame_dt, settings.vision.settle_dwell_s)
     return ArmRollout(
         history=hist,
