@@ -18,6 +18,7 @@ import json
 import os
 import struct
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -197,6 +198,9 @@ def _read_export(path: Path):
 #: The programs :func:`kept_program` compiled in this process, by file and by
 #: the devices of the arguments (one executable per device).
 _KEPT: dict[Path, dict[tuple, tuple]] = {}
+#: One lock per entry of :data:`_KEPT`: threads compile each program once.
+_LOCKS: dict[Path, threading.Lock] = {}
+_LOCKS_GUARD = threading.Lock()
 
 
 def _is_key(x) -> bool:
@@ -265,9 +269,10 @@ def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callabl
         if path is None:
             return None
         devices = _devices(raw)
-        compiled = _KEPT.setdefault(path, {})
-        if devices not in compiled:  # not compiled in this process for these devices yet
-            compiled[devices] = _compile(path, fun, raw, impls, treedef)
+        with _lock(path):  # a second thread asking for the same program waits for the first's
+            compiled = _KEPT.setdefault(path, {})
+            if devices not in compiled:  # not compiled in this process for these devices yet
+                compiled[devices] = _compile(path, fun, raw, impls, treedef)
     except Exception:  # noqa: BLE001 (no cache, or a stale or unreadable entry: the caller's jit)
         return None
     c, out_tree = compiled[devices]
@@ -286,6 +291,45 @@ def kept_program(kind: str, fun: Callable, args: tuple, parts: tuple) -> Callabl
     return call
 
 
+def _lock(path: Path) -> threading.Lock:
+    """The lock of the entry at ``path`` (one per entry and process)."""
+    with _LOCKS_GUARD:
+        return _LOCKS.setdefault(path, threading.Lock())
+
+
+def _trace_entry(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tuple:
+    """Trace and lower ``fun`` on the arguments' leaves (``jax.export``), write the
+    entry at ``path``; returns ``(exported, output treedef)``."""
+    box = {}
+
+    def flat(*xs):
+        ys, box["tree"] = jax.tree.flatten(fun(*jax.tree.unflatten(treedef, _wrapped(xs, impls))))
+        return ys
+
+    specs = [jax.ShapeDtypeStruct(*_aval(x)) for x in raw]
+    blob = jax.export.export(jax.jit(flat))(*specs).serialize()
+    _write_entry(path, _EXPORT_MAGIC, box["tree"], blob)
+    return jax.export.deserialize(blob), box["tree"]
+
+
+def keep_traced(kind: str, fun: Callable, args: tuple, parts: tuple) -> None:
+    """Write :func:`kept_program`'s entry for the same arguments, without
+    compiling it: a thread that runs it ahead of the caller's
+    :func:`kept_program` takes the tracing (Python) off the caller's path, and
+    the caller, waiting on the entry's lock meanwhile, only reads the entry and
+    compiles. Does nothing without a cache or where the entry exists; never
+    raises (the caller traces as before)."""
+    try:
+        path, raw, impls, _, treedef = _kept_key(kind, args, parts)
+        if path is None:
+            return
+        with _lock(path):
+            if not path.is_file():
+                _trace_entry(path, fun, raw, impls, treedef)
+    except Exception:  # noqa: BLE001, S110 (the caller's kept_program traces it)
+        pass
+
+
 def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tuple:
     """``(executable, output treedef)`` of the entry at ``path``: loaded, or traced
     and written first; an unreadable entry is deleted (and raises)."""
@@ -296,17 +340,7 @@ def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tupl
             path.unlink(missing_ok=True)  # the next process writes it again
             raise
     else:
-        box = {}
-
-        def flat(*xs):
-            ys, box["tree"] = jax.tree.flatten(fun(*jax.tree.unflatten(treedef, _wrapped(xs, impls))))
-            return ys
-
-        specs = [jax.ShapeDtypeStruct(*_aval(x)) for x in raw]
-        blob = jax.export.export(jax.jit(flat))(*specs).serialize()
-        out_tree = box["tree"]
-        _write_entry(path, _EXPORT_MAGIC, out_tree, blob)
-        exported = jax.export.deserialize(blob)
+        exported, out_tree = _trace_entry(path, fun, raw, impls, treedef)
     if len(exported.out_avals) != out_tree.num_leaves:
         raise ValueError("an output tree that does not match the program")
     return jax.jit(exported.call).lower(*raw).compile(), out_tree

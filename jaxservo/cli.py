@@ -68,6 +68,9 @@ class _Job:
     # The derived checks (JAX and MuJoCo): None for none. Once passed, remembered
     # for the same inputs (jaxservo._checked) and skipped, JAX-free.
     preflight: Callable[[Any], None] | None = None
+    # Work a run can start beside its preflight (in a thread; its errors are
+    # ignored, the run does the work itself then): None for none.
+    prepare: Callable[[Any], None] | None = None
     # True: ``out`` already holds this config's finished result, whose derived
     # checks passed when it ran (the preflight is skipped: a re-merge is fast).
     finished: Callable[[Any, Path], bool] = lambda cfg, out: False
@@ -88,6 +91,25 @@ def _scenario_reachable(rc, prefix: str = "") -> None:
         build_scenario(rc)
     except ConfigError as e:
         raise e.under(prefix) from None
+
+
+def _start_prepare(job: _Job, cfg) -> None:
+    """``job.prepare(cfg)`` in a daemon thread (a refusal's exit does not wait for it)."""
+    import threading
+
+    def go():
+        try:
+            job.prepare(cfg)
+        except Exception:  # noqa: BLE001, S110 (the run does the same work itself)
+            pass
+
+    threading.Thread(target=go, name=f"jaxservo-{job.name}-prepare", daemon=True).start()
+
+
+def _prepare_run(rc) -> None:
+    from jaxservo.scenario import prepare_run
+
+    prepare_run(rc)
 
 
 # --------------------------------------------------------------------------- jobs
@@ -249,7 +271,9 @@ def _jobs() -> dict[str, _Job]:
 
     own_dtype = lambda c: c.dtype  # noqa: E731
     return {
-        "run": _Job("run", RunConfig, _run_arm, dtype=own_dtype, preflight=_scenario_reachable),
+        "run": _Job(
+            "run", RunConfig, _run_arm, dtype=own_dtype, preflight=_scenario_reachable, prepare=_prepare_run
+        ),
         "depth-tables": _Job("depth-tables", DepthTablesConfig, _depth_tables, dtype=own_dtype),
         "compare-opencv": _Job("compare-opencv", CompareConfig, _compare, dtype=own_dtype),
         "study": dataclasses.replace(_resumable("study", StudyConfig, _study), finished=_study_finished),
@@ -339,6 +363,8 @@ def _drive(job: _Job, args) -> int:
     pid = _distributed(args)
     try:
         if preflight:
+            if job.prepare is not None and not args.check:
+                _start_prepare(job, cfg)
             job.preflight(cfg)
             _checked.remember(record)
     except cfgmod.ConfigError as e:

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxservo._chunks import map_chunks, n_chunks
-from jaxservo._export import kept_outputs, kept_program
+from jaxservo._chunks import map_chunks, n_chunks, split
+from jaxservo._export import keep_traced, kept_outputs, kept_program
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
 from jaxservo.config import ConfigError, Note
@@ -162,26 +162,21 @@ def rollout_batch(
     return jax.vmap(one)(episodes, keys)
 
 
-def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
-    """The :class:`Scenario` of ``cfg``: the arm (built from the shipped MJCF unless
-    ``arm`` is given), the target's vertices (object frame [m]), the episode
-    (initial joint angles ``q0`` (nv,) [rad] from IK, the desired image
-    ``uv_star`` (4, 2) [px] taught at the desired pose, desired depths
-    ``z_star`` (4,) [m], gains, noise), the desired joint angles and camera pose
-    ``(R_w_c*, t_w_c*)`` in the world. Poses that cannot be reached or from which
-    the target is not in view raise :class:`ConfigError` naming the field."""
+def _scenario_arm(cfg: RunConfig, arm: Arm | None) -> Arm:
+    """The arm of ``cfg`` (the shipped MJCF unless ``arm`` is given), with its lens."""
     if arm is None:
         arm = make_arm(load_mj_model(joint_limits=cfg.joint_limits, timestep=cfg.physics_dt))
-    dtype = arm.q_min.dtype
     if cfg.lens is not None:
+        dtype = arm.q_min.dtype
         arm = dataclasses.replace(
             arm, camera=dataclasses.replace(arm.camera, distortion=cfg.lens.distortion(dtype))
         )
-    # Host values in and out: no eager XLA program per operation; the arrays
-    # kept are fresh device arrays (a jit output's sharding would change the
-    # lowered programs that take them, and their cache keys).
-    host = lambda x: np.asarray(x, dtype)  # noqa: E731
-    dev = lambda x: jax.device_put(host(x))  # noqa: E731
+    return arm
+
+
+def _setup_args(cfg: RunConfig, arm: Arm) -> tuple[tuple, dict]:
+    """The setup program's arguments (host values) and static settings."""
+    host = lambda x: np.asarray(x, arm.q_min.dtype)  # noqa: E731
     args = (
         arm,
         host(cfg.desired_depth),
@@ -192,7 +187,20 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
         host(HOME_Q),
         np.int32(2),  # solves: both poses (a traced count: see _setup)
     )
-    static = dict(target=cfg.target, rounding=bool(cfg.rounding))
+    return args, dict(target=cfg.target, rounding=bool(cfg.rounding))
+
+
+def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
+    """The :class:`Scenario` of ``cfg``: the arm (built from the shipped MJCF unless
+    ``arm`` is given), the target's vertices (object frame [m]), the episode
+    (initial joint angles ``q0`` (nv,) [rad] from IK, the desired image
+    ``uv_star`` (4, 2) [px] taught at the desired pose, desired depths
+    ``z_star`` (4,) [m], gains, noise), the desired joint angles and camera pose
+    ``(R_w_c*, t_w_c*)`` in the world. Poses that cannot be reached or from which
+    the target is not in view raise :class:`ConfigError` naming the field."""
+    arm = _scenario_arm(cfg, arm)
+    # Host values in and out: no eager XLA program per operation.
+    args, static = _setup_args(cfg, arm)
     # Remembered for the same arguments (jaxservo._export.kept_outputs): a warm
     # process loads neither the program nor its executable.
     out = kept_outputs("setup", lambda *a: setup_program()(*a, **static), args, tuple(static.items()))
@@ -222,6 +230,14 @@ def build_scenario(cfg: RunConfig, arm: Arm | None = None) -> Scenario:
             "an initial pose from which the target's four vertices are in view",
             (cfg.initial_offset, cfg.initial_rotation_deg),
         )
+    return _assemble(cfg, arm, out)
+
+
+def _assemble(cfg: RunConfig, arm: Arm, out: dict) -> Scenario:
+    """The :class:`Scenario` of the setup program's host results ``out``. The
+    arrays kept are fresh device arrays (a jit output's sharding would change
+    the lowered programs that take them, and their cache keys)."""
+    dev = lambda x: jax.device_put(np.asarray(x, arm.q_min.dtype))  # noqa: E731
     face = jax.tree.map(dev, out["face"])
     episode = ArmEpisode(
         q0=dev(out["q"][1]),
@@ -362,21 +378,61 @@ def _same_key_data(seed: int, n: int) -> np.ndarray:
     return np.repeat(data[None], n, axis=0)
 
 
+def _rollout_entry(arm: Arm, target: Target, eps: ArmEpisode, key_data: np.ndarray, *, frames, settings):
+    """The kept program of :func:`_compiled_rollout`: ``(kind, fun, args, parts)``."""
+
+    def fun(a, t, e, kd):
+        return rollout_batch(a, t, e, jax.random.wrap_key_data(kd), frames=frames, settings=settings)
+
+    return "rollout", fun, (arm, target, eps, key_data), (frames, settings)
+
+
 def _compiled_rollout(arm: Arm, target: Target, eps: ArmEpisode, key_data: np.ndarray, *, frames, settings):
     """:func:`rollout_batch` compiled for arguments shaped as these (``key_data``:
     of the keys, :func:`_same_key_data`), as ``call(eps, key_data) -> ArmRollout``
     on a batch of that shape; through the persistent cache's traced program
     where there is one (:func:`jaxservo._export.kept_program`)."""
 
-    def fun(a, t, e, kd):
-        return rollout_batch(a, t, e, jax.random.wrap_key_data(kd), frames=frames, settings=settings)
-
-    run = kept_program("rollout", fun, (arm, target, eps, key_data), (frames, settings))
+    run = kept_program(*_rollout_entry(arm, target, eps, key_data, frames=frames, settings=settings))
     if run is not None:
         return lambda e, kd: run(arm, target, e, kd)
     keys = jax.random.wrap_key_data(key_data)
     c = rollout_batch.lower(arm, target, eps, keys, frames=frames, settings=settings).compile()
     return lambda e, kd: c(arm, target, e, jax.random.wrap_key_data(kd))
+
+
+def _rule_batch(cfg: RunConfig, sc: Scenario):
+    """``(pairs, episodes, key data)``: the (interaction, depth source) pairs that
+    ``cfg`` runs (the compared rules and its own, or its own alone) and their
+    batch of the scenario's episode, built on the host (no eager XLA program
+    per field), with the same noise for every rule."""
+    own = (cfg.interaction, cfg.depth_source)
+    pairs = COMPARED_RULES + ((own,) if own not in COMPARED_RULES else ()) if cfg.compare_rules else (own,)
+    eps = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], len(pairs), axis=0), sc.episode)
+    eps = eps._replace(
+        interaction=np.array([_index("interaction", INTERACTION_FORMS, f) for f, _ in pairs], np.int32),
+        depth_source=np.array([_index("depth_source", DEPTH_SOURCES, s) for _, s in pairs], np.int32),
+    )
+    return pairs, eps, _same_key_data(cfg.seed, len(pairs))
+
+
+def prepare_run(cfg: RunConfig) -> None:
+    """Trace :func:`run_scenario`'s rollout program ahead of its setup, on a
+    placeholder scenario of the same shapes (the setup program's abstract
+    results as zeros), and keep it (:func:`jaxservo._export.keep_traced`):
+    ``jaxservo run`` calls it in a thread while its preflight runs the setup,
+    so the rollout's tracing (Python) runs beside the setup's XLA compile and
+    the run only compiles. Nothing is compiled or run here; without a
+    persistent cache it does nothing."""
+    if not jax.config.jax_compilation_cache_dir:
+        return
+    arm = _scenario_arm(cfg, None)
+    args, static = _setup_args(cfg, arm)
+    shapes = jax.eval_shape(lambda *a: setup_program()(*a, **static), *args)
+    sc = _assemble(cfg, arm, jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes))
+    _, eps, key_data = _rule_batch(cfg, sc)
+    chunk = split((eps, key_data), n_chunks(len(key_data)))[0]
+    keep_traced(*_rollout_entry(arm, sc.target, *chunk, frames=cfg.frames(arm), settings=cfg.settings()))
 
 
 def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: None):
@@ -389,15 +445,8 @@ def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: Non
     frames = cfg.frames(sc.arm)
     n = settings.steps_per_frame(sc.arm.dt)
     own = (cfg.interaction, cfg.depth_source)
-    pairs = COMPARED_RULES + ((own,) if own not in COMPARED_RULES else ()) if cfg.compare_rules else (own,)
+    pairs, eps, key_data = _rule_batch(cfg, sc)
     rules = [rule_label(*p) for p in pairs]
-    # The batch is built on the host: no eager XLA program per field.
-    eps = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], len(rules), axis=0), sc.episode)
-    eps = eps._replace(
-        interaction=np.array([_index("interaction", INTERACTION_FORMS, f) for f, _ in pairs], np.int32),
-        depth_source=np.array([_index("depth_source", DEPTH_SOURCES, s) for _, s in pairs], np.int32),
-    )
-    key_data = _same_key_data(cfg.seed, len(rules))  # the same noise for every rule
     k = n_chunks(len(rules))
     progress(
         f"compiling the rollout ({len(rules)} episode(s) in {k} chunk(s) at once,"

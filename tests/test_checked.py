@@ -9,6 +9,7 @@ import io as stdio
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from unittest import mock
 
@@ -120,6 +121,11 @@ def test_the_key_is_the_same_in_another_process(tmp_path):
 class _Calls:
     def __init__(self, fail: bool = False):
         self.preflights, self.runs, self.jax, self.fail = 0, 0, 0, fail
+        self.prepared = threading.Semaphore(0)
+
+    def prepare(self, cfg):
+        self.prepared.release()
+        raise RuntimeError("a failing prepare does not stop the run")
 
     def preflight(self, cfg):
         self.preflights += 1
@@ -132,7 +138,9 @@ class _Calls:
 
 
 def _main(calls: _Calls, argv: list[str]) -> tuple[int, str, str]:
-    job = dataclasses.replace(cli._jobs()["run"], preflight=calls.preflight, run=calls.run)
+    job = dataclasses.replace(
+        cli._jobs()["run"], preflight=calls.preflight, run=calls.run, prepare=calls.prepare
+    )
 
     def configure(*a, **k):
         calls.jax += 1
@@ -163,6 +171,24 @@ def test_a_passed_preflight_is_skipped_for_the_same_inputs_only(tmp_path, monkey
     cfg.write_text("desired_depth: 0.41\n")  # another input: checked again
     rc, _, stderr = _main(calls, ["run", "--config", str(cfg), "--out", str(tmp_path / "out2"), "--check"])
     assert rc == 0 and calls.preflights == 2, stderr
+
+
+def test_a_run_prepares_beside_its_preflight_only(tmp_path, monkeypatch):
+    """The job's prepare (jaxservo run: the rollout traced ahead) starts in a
+    thread when a run's preflight runs: not for --check, not when the check is
+    remembered; a prepare that raises changes nothing."""
+    monkeypatch.setenv("JAXSERVO_JAX_CACHE", str(tmp_path / "cache"))
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("desired_depth: 0.4\n")
+    argv = ["run", "--config", str(cfg)]
+    calls = _Calls()
+    assert _main(calls, [*argv, "--check"])[0] == 0 and calls.preflights == 1
+    assert not calls.prepared.acquire(timeout=0.2)
+    cfg.write_text("desired_depth: 0.41\n")
+    assert _main(calls, [*argv, "--out", str(tmp_path / "a")])[0] == 0
+    assert calls.prepared.acquire(timeout=30) and (calls.preflights, calls.runs) == (2, 1)
+    assert _main(calls, [*argv, "--out", str(tmp_path / "b")])[0] == 0  # remembered
+    assert (calls.preflights, calls.runs) == (2, 2) and not calls.prepared.acquire(timeout=0.2)
 
 
 def test_a_failed_preflight_is_never_remembered(tmp_path, monkeypatch):
