@@ -25,7 +25,9 @@ Cases (``--cases``: names or groups, comma-separated; default all):
   (:data:`STUDY_YAML`: 2 conditions x 8 episodes of 20 s, chunks of 8);
   ``study_resume``: the same command again on the finished folder (it re-merges;
   cold: on the cold run's folder with a new empty cache, warm: on the warm run's
-  folder with the study's cache);
+  folder with the study's cache); ``study_half``: resumed on a copy of that
+  folder without its last chunk and its merged results (half the episodes to
+  run: the "resume within 5 s plus the remaining episodes" goal);
 - ``tune_grad``: one tuning gradient of ``configs/tune.yaml`` (reverse mode,
   per-frame remat), as ``experiments/bench_compile.py`` computes it
   (``tune_grad_forward``: the same in forward mode, only when named);
@@ -68,6 +70,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 import time
 
@@ -412,6 +415,27 @@ def cases() -> list[Case]:
             "study_resume",
             "the same jaxservo study again on its finished folder (re-merge)",
             resume_argv,
+            prepare="study",
+        )
+    )
+
+    def half_argv(w, p, i):  # a copy of the study's finished folder with its last chunk removed
+        half = os.path.join(w, f"half-{p}-{i}")
+        shutil.copytree(study_argv(w, p, 0)[-1], half)
+        chunks = sorted(os.listdir(os.path.join(half, "chunks")))
+        os.remove(os.path.join(half, "chunks", chunks[-1]))
+        for name in os.listdir(half):  # the merged results: written again at the end
+            if name not in ("chunks", "config.yaml", "job.json"):
+                path = os.path.join(half, name)
+                shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+        return ["study", _write(w, "study.yaml", STUDY_YAML), "--no-progress", "--out", half]
+
+    out.append(
+        Case(
+            "study_half",
+            "study_resume",
+            "the same jaxservo study resumed on a copy of its folder without its last chunk (8 of 16 episodes to run)",
+            half_argv,
             prepare="study",
         )
     )

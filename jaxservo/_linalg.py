@@ -17,11 +17,17 @@ from jaxservo._scan import tie
 Array = jax.Array
 
 
-def solve_small(A: Array, b: Array, *, rtol: float | None = None) -> tuple[Array, Array]:
+def solve_small(A: Array, b: Array, *, rtol: float | None = None, loop: bool = False) -> tuple[Array, Array]:
     """Solve ``A x = b`` for a small (n, n) ``A`` by Gaussian elimination with
     partial pivoting. Returns ``(x, ok)``; where a pivot falls below ``rtol``
     times the largest entry of ``A`` (singular or non-finite), ``ok`` is False
     and ``x`` is zero. Linear in ``b``, so it can be transposed (reverse mode).
+
+    Unrolled by default (the fastest at large batch); ``loop=True`` runs one
+    elimination step and one back-substitution step in a ``fori_loop`` each:
+    the same pivots and eliminations in a program about n times smaller (the
+    arm's 6 x 6 systems, whose unrolled form was about 2 s of ``jaxservo run``'s
+    compile); the back substitution's sums may round differently (1 ulp).
     """
     n = A.shape[-1]
     dtype = A.dtype
@@ -32,6 +38,8 @@ def solve_small(A: Array, b: Array, *, rtol: float | None = None) -> tuple[Array
     scale = jnp.max(jnp.abs(A))
     ok = finite & (scale > 0)
     rows = jnp.arange(n)
+    if loop:
+        return _solve_loop(A, b, rows, ok, rtol * scale)
     pivots = []
     for k in range(n):
         p = jnp.argmax(jnp.abs(A[k:, k])) + k
@@ -57,17 +65,66 @@ def solve_small(A: Array, b: Array, *, rtol: float | None = None) -> tuple[Array
     return jnp.where(ok, x, jnp.zeros_like(x)), ok
 
 
+def _pivot_row(A: Array, rows: Array, k) -> tuple[Array, Array]:
+    """The row ``p >= k`` of the largest ``|A[p, k]|`` (the first of equals) and
+    ``A`` with rows ``k`` and ``p`` swapped; ``k`` may be traced."""
+    col = jax.lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False)
+    p = jnp.argmax(jnp.where(rows >= k, jnp.abs(col), -1.0))
+    return p, _swap_rows(A, rows, k, p)
+
+
+def _solve_loop(A: Array, b: Array, rows: Array, ok: Array, tol: Array) -> tuple[Array, Array]:
+    """:func:`solve_small`'s ``loop=True`` form on the sanitized ``A``."""
+    n = A.shape[-1]
+
+    def eliminate(k, c):
+        A, b, pivots, ok = c
+        p, A = _pivot_row(A, rows, k)
+        b_k, b_p = b[k], b[p]
+        b = jnp.where(rows == k, b_p, jnp.where(rows == p, b_k, b))
+        pivot = A[k, k]
+        ok_k = jnp.abs(pivot) > tol
+        pivot = jnp.where(ok_k, pivot, 1.0)
+        f = jnp.where(rows > k, jax.lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False) / pivot, 0.0)
+        A = A + (-f[:, None] * A[k][None, :])
+        b = b + (-f * b[k])
+        return A, b, pivots.at[k].set(pivot), ok & ok_k
+
+    A, b, pivots, ok = jax.lax.fori_loop(0, n, eliminate, (A, b, jnp.ones_like(b), ok))
+
+    def substitute(i, x):
+        k = n - 1 - i
+        s = b[k] - jnp.sum(jnp.where(rows > k, A[k] * x, 0.0))
+        return x.at[k].set(s / pivots[k])
+
+    x = jax.lax.fori_loop(0, n, substitute, jnp.zeros_like(b))
+    return jnp.where(ok, x, jnp.zeros_like(x)), ok
+
+
 def _swap_rows(A: Array, rows: Array, k: int, p: Array) -> Array:
     row_k, row_p = A[k], A[p]
     return jnp.where((rows == k)[:, None], row_p[None, :], jnp.where((rows == p)[:, None], row_k[None, :], A))
 
 
-def det_small(A: Array) -> Array:
+def det_small(A: Array, *, loop: bool = False) -> Array:
     """Determinant of a small (n, n) ``A`` by Gaussian elimination with partial
-    pivoting, unrolled (no LAPACK call under ``vmap``)."""
+    pivoting, unrolled (no LAPACK call under ``vmap``); ``loop=True``: the same
+    steps in a ``fori_loop`` (one copy in the program, see :func:`solve_small`)."""
     n = A.shape[-1]
     rows = jnp.arange(n)
     det = jnp.ones((), A.dtype)
+    if loop:
+
+        def step(k, c):
+            A, det = c
+            p, A = _pivot_row(A, rows, k)
+            pivot = A[k, k]
+            det = det * jnp.where(p != k, -pivot, pivot)
+            f = jnp.where(rows > k, jax.lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False), 0.0)
+            f = f / jnp.where(pivot == 0, 1.0, pivot)
+            return A + (-f[:, None] * A[k][None, :]), det
+
+        return jax.lax.fori_loop(0, n, step, (A, det))[1]
     for k in range(n):
         p = jnp.argmax(jnp.abs(A[k:, k])) + k
         A = _swap_rows(A, rows, k, p)

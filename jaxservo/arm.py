@@ -262,8 +262,8 @@ def manipulability(J: Array) -> Array:
     nv = 6), by unrolled elimination (no batched LAPACK call under ``vmap``)."""
     check_shape("manipulability", "J", J, (6, None))
     if J.shape[0] == J.shape[1]:
-        return jnp.abs(det_small(J))
-    return jnp.sqrt(jnp.maximum(det_small(J @ J.T), 0.0))
+        return jnp.abs(det_small(J, loop=True))
+    return jnp.sqrt(jnp.maximum(det_small(J @ J.T, loop=True), 0.0))
 
 
 def joint_velocity(J: Array, v: Array, *, w0: float, damping_max: float) -> tuple[Array, Array]:
@@ -278,7 +278,7 @@ def joint_velocity(J: Array, v: Array, *, w0: float, damping_max: float) -> tupl
     w = manipulability(J)
     lam2 = jnp.where(w < w0, damping_max**2 * (1.0 - w / w0) ** 2, 0.0)
     A = J @ J.T + lam2 * jnp.eye(J.shape[0], dtype=J.dtype)
-    y, _ = solve_small(A, v)
+    y, _ = solve_small(A, v, loop=True)
     return J.T @ y, w
 
 
@@ -319,7 +319,7 @@ def solve_ik(
         J = camera_jacobian(arm, d, arm.R_f_c, arm.t_f_c)
         # The pose error is expressed in the current camera frame, as J is.
         lam2 = 1e-6 + 1e-2 * jnp.sum(err * err)
-        dq, _ = solve_small(J.T @ J + lam2 * jnp.eye(arm.nv, dtype=q.dtype), J.T @ err)
+        dq, _ = solve_small(J.T @ J + lam2 * jnp.eye(arm.nv, dtype=q.dtype), J.T @ err, loop=True)
         step = jnp.minimum(1.0, 0.5 / jnp.maximum(jnp.max(jnp.abs(dq)), 1e-12))
         # The last pass only evaluates the final error: one copy of the
         # kinematics in the program (its HLO is most of the setup's compile).

@@ -87,6 +87,64 @@ def test_jacobi_svd_against_numpy(dtype, tol):
 
 
 @functools.cache
+def _elimination_pair():
+    """jit(vmap) of the unrolled and the looped elimination (solve and det)."""
+    from jaxservo._linalg import det_small, solve_small
+
+    def both(A, b):
+        return [(*solve_small(A, b, loop=loop), det_small(A, loop=loop)) for loop in (False, True)]
+
+    return jax.jit(jax.vmap(both))
+
+
+@pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-12), (np.float32, 2e-5)])
+def test_looped_elimination_equals_the_unrolled_and_numpy(dtype, tol):
+    """solve_small / det_small with ``loop=True`` (the arm's 6 x 6 systems) give
+    the unrolled forms' pivoting decisions and results, and NumPy's, to ``tol``
+    relative, on 64 random matrices with column scales over four decades, an
+    eighth of them singular (ok False, x zero, det about zero)."""
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(64, 6, 6)) * rng.uniform(0.01, 100, size=(64, 1, 6))
+    A[::8, :, 4] = 3.0 * A[::8, :, 1]
+    b = rng.normal(size=(64, 6))
+    (x0, ok0, d0), (x1, ok1, d1) = _elimination_pair()(jnp.asarray(A, dtype), jnp.asarray(b, dtype))
+    np.testing.assert_array_equal(np.asarray(ok0), np.asarray(ok1))
+    assert not np.asarray(ok1)[::8].any() and np.asarray(ok1)[1::8].all()
+    assert not np.asarray(x1)[::8].any()
+    x_np = np.linalg.solve(A[1::8], b[1::8, :, None])[..., 0]
+    scale = np.abs(x_np).max(axis=1, keepdims=True) * np.linalg.cond(A[1::8])[:, None]
+    for x in (x0, x1):
+        assert (np.abs(np.asarray(x, np.float64)[1::8] - x_np) / scale).max() < tol
+    d_np = np.linalg.det(A)
+    d_scale = np.prod(np.linalg.norm(A, axis=1), axis=1)  # Hadamard's bound on |det|
+    for d in (d0, d1):
+        assert (np.abs(np.asarray(d, np.float64) - d_np) / d_scale).max() < tol
+
+
+def test_looped_elimination_differentiates_like_the_unrolled():
+    """Reverse mode through the loops (the tuning gradient's path through the
+    arm's joint velocities) equals the unrolled forms' (float64, 1e-10)."""
+    from jaxservo._linalg import det_small, solve_small
+
+    rng = np.random.default_rng(5)
+    A, b = jnp.asarray(rng.normal(size=(6, 6))), jnp.asarray(rng.normal(size=6))
+    grads = [
+        (
+            jax.jacrev(lambda A, b: solve_small(A, b, loop=loop)[0], argnums=(0, 1))(A, b),
+            jax.grad(lambda A: det_small(A, loop=loop))(A),
+        )
+        for loop in (False, True)
+    ]
+    for a, c in zip(jax.tree.leaves(grads[1]), jax.tree.leaves(grads[0]), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-10, atol=1e-10)
+    # and the determinant's gradient is the adjugate's transpose: det(A) A^-T
+    A_np = np.asarray(A)
+    np.testing.assert_allclose(
+        np.asarray(grads[1][1]), np.linalg.det(A_np) * np.linalg.inv(A_np).T, rtol=1e-9
+    )
+
+
+@functools.cache
 def _pinv_pair(dtype_name):
     """jit(vmap) of the fast thresholded solve and of the SVD it must equal."""
     from jaxservo._linalg import pinv_small, pinv_solve
