@@ -121,27 +121,27 @@ def test_looped_elimination_equals_the_unrolled_and_numpy(dtype, tol):
         assert (np.abs(np.asarray(d, np.float64) - d_np) / d_scale).max() < tol
 
 
-def test_looped_elimination_differentiates_like_the_unrolled():
+def test_looped_elimination_differentiates_in_closed_form():
     """Reverse mode through the loops (the tuning gradient's path through the
-    arm's joint velocities) equals the unrolled forms' (float64, 1e-10)."""
+    arm's joint velocities), float64, 1e-10 relative: for ``x = A^-1 b`` and a
+    random ``w``, ``d(w . x)/db = A^-T w`` and ``d(w . x)/dA = -(A^-T w) x^T``;
+    ``d det(A) / dA = det(A) A^-T``."""
     from jaxservo._linalg import det_small, solve_small
 
     rng = np.random.default_rng(5)
-    A, b = jnp.asarray(rng.normal(size=(6, 6))), jnp.asarray(rng.normal(size=6))
-    grads = [
-        (
-            jax.jacrev(lambda A, b: solve_small(A, b, loop=loop)[0], argnums=(0, 1))(A, b),
-            jax.grad(lambda A: det_small(A, loop=loop))(A),
+    A, b, w = rng.normal(size=(6, 6)), rng.normal(size=6), rng.normal(size=6)
+    f = jax.jit(
+        lambda A, b: (
+            jax.grad(lambda A, b: jnp.asarray(w) @ solve_small(A, b, loop=True)[0], argnums=(0, 1))(A, b),
+            jax.grad(lambda A: det_small(A, loop=True))(A),
         )
-        for loop in (False, True)
-    ]
-    for a, c in zip(jax.tree.leaves(grads[1]), jax.tree.leaves(grads[0]), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-10, atol=1e-10)
-    # and the determinant's gradient is the adjugate's transpose: det(A) A^-T
-    A_np = np.asarray(A)
-    np.testing.assert_allclose(
-        np.asarray(grads[1][1]), np.linalg.det(A_np) * np.linalg.inv(A_np).T, rtol=1e-9
     )
+    g_A, g_b, g_det = (np.asarray(g) for g in jax.tree.leaves(f(jnp.asarray(A), jnp.asarray(b))))
+    y = np.linalg.solve(A.T, w)
+    x = np.linalg.solve(A, b)
+    np.testing.assert_allclose(g_b, y, rtol=1e-10)
+    np.testing.assert_allclose(g_A, -np.outer(y, x), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(g_det, np.linalg.det(A) * np.linalg.inv(A).T, rtol=1e-10, atol=1e-12)
 
 
 @functools.cache
