@@ -277,9 +277,10 @@ def rollout(
     # rollout's HLO is mostly MJX's kinematics): pass j = 0..frames runs the
     # physics steps that end at frame j, then frame j's law on the fresh
     # kinematics. Each physics step is control_step then position_velocity
-    # (MuJoCo's order, the loop boundary moved); pass 0's steps skip the
-    # control step (a branch on the unbatched pass index), so they compute
-    # the initial kinematics at q0. The last pass's law is not recorded.
+    # (MuJoCo's order, the loop boundary moved); pass 0's steps discard the
+    # control step (a select on the unbatched pass index; its values and
+    # derivatives at make_data's state are finite, tests/test_arm.py), so they
+    # compute the initial kinematics at q0. The last pass's law is not recorded.
     d0 = make_data(arm).replace(qpos=episode.q0)
     n_pts = p_w.shape[0]
     vs0 = vision_start(
@@ -291,7 +292,10 @@ def rollout(
     def physics(qd_ref, first, c: _Physics) -> _Physics:
         hold = lambda c: (c.d, c.pi, zeros, zeros)
         advance = lambda c: control_step(arm, c.d, qd_ref, episode.pi, c.pi)
-        d, pi, tau, excess = jax.lax.cond(first, hold, advance, c)
+        if arm.constrained:  # the constraint solver: a branch (its values at make_data are not checked)
+            d, pi, tau, excess = jax.lax.cond(first, hold, advance, c)
+        else:  # a select: a branch copied the carry every step (8-24 % slower at batch 1024)
+            d, pi, tau, excess = jax.tree.map(lambda a, h: jnp.where(first, h, a), advance(c), hold(c))
         d = position_velocity(arm, d)
         outside = jnp.any((d.qpos < arm.q_min) | (d.qpos > arm.q_max)) & ~first
         return _Physics(

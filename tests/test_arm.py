@@ -42,6 +42,37 @@ def sc():
     return _arm.scenario()[1]
 
 
+def test_control_step_at_the_initial_state_is_finite_with_finite_derivatives(sc):
+    """The rollout's pass 0 computes control_step on make_data's state (no
+    kinematics yet) and discards it by a select: its values and its reverse-mode
+    derivatives there (with respect to q0, the reference and the PI gains, the
+    tuning gradient's inputs) must be finite, or a zero cotangent would still
+    make the gradient NaN (0 * inf)."""
+    from jaxservo.joint_control import pi_init
+    from jaxservo.sim_arm import control_step
+
+    arm, ep = sc.arm, sc.episode
+    pi0 = pi_init(arm.nv, ep.q0.dtype)
+
+    def f(q0, qd_ref, kp, ki):
+        return control_step(arm, A.make_data(arm).replace(qpos=q0), qd_ref, PIGains(kp, ki), pi0)
+
+    args = (ep.q0, jnp.full(arm.nv, 0.3), ep.pi.kp, ep.pi.ki)
+    out, vjp = jax.vjp(f, *args)
+    floats = [x for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    assert floats and all(bool(jnp.all(jnp.isfinite(x))) for x in floats)
+    rng = np.random.default_rng(0)
+    ct = jax.tree.map(
+        lambda x: (
+            jnp.asarray(rng.normal(size=x.shape), x.dtype)
+            if jnp.issubdtype(x.dtype, jnp.inexact)
+            else np.zeros(x.shape, jax.dtypes.float0)
+        ),
+        out,
+    )
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in vjp(ct))
+
+
 def test_model_loads_in_c_and_mjx_without_contacts_or_limits():
     m = _arm.mj_model()
     assert (m.nq, m.nv, m.nu) == (6, 6, 6)
