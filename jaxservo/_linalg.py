@@ -65,12 +65,29 @@ def solve_small(A: Array, b: Array, *, rtol: float | None = None, loop: bool = F
     return jnp.where(ok, x, jnp.zeros_like(x)), ok
 
 
+def _column(X: Array, j) -> Array:
+    """Column ``j`` of ``X`` (``j`` may be traced)."""
+    return jax.lax.dynamic_index_in_dim(X, j, axis=1, keepdims=False)
+
+
+def _put_column(X: Array, j, x: Array) -> Array:
+    """``X`` with column ``j`` set to ``x`` (``j`` may be traced)."""
+    return jax.lax.dynamic_update_index_in_dim(X, x, j, axis=1)
+
+
 def _pivot_row(A: Array, rows: Array, k) -> tuple[Array, Array]:
     """The row ``p >= k`` of the largest ``|A[p, k]|`` (the first of equals) and
     ``A`` with rows ``k`` and ``p`` swapped; ``k`` may be traced."""
-    col = jax.lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False)
-    p = jnp.argmax(jnp.where(rows >= k, jnp.abs(col), -1.0))
+    p = jnp.argmax(jnp.where(rows >= k, jnp.abs(_column(A, k)), -1.0))
     return p, _swap_rows(A, rows, k, p)
+
+
+def _eliminate_below(A: Array, rows: Array, k, divisor: Array) -> tuple[Array, Array]:
+    """One elimination step of the looped forms: the factors ``f`` of the rows
+    below ``k`` (``A[i, k] / divisor``, zero elsewhere) and ``A`` with ``f``
+    times row ``k`` subtracted from them."""
+    f = jnp.where(rows > k, _column(A, k) / divisor, 0.0)
+    return A + (-f[:, None] * A[k][None, :]), f
 
 
 def _solve_loop(A: Array, b: Array, rows: Array, ok: Array, tol: Array) -> tuple[Array, Array]:
@@ -85,8 +102,7 @@ def _solve_loop(A: Array, b: Array, rows: Array, ok: Array, tol: Array) -> tuple
         pivot = A[k, k]
         ok_k = jnp.abs(pivot) > tol
         pivot = jnp.where(ok_k, pivot, 1.0)
-        f = jnp.where(rows > k, jax.lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False) / pivot, 0.0)
-        A = A + (-f[:, None] * A[k][None, :])
+        A, f = _eliminate_below(A, rows, k, pivot)
         b = b + (-f * b[k])
         return A, b, pivots.at[k].set(pivot), ok & ok_k
 
@@ -120,9 +136,7 @@ def det_small(A: Array, *, loop: bool = False) -> Array:
             p, A = _pivot_row(A, rows, k)
             pivot = A[k, k]
             det = det * jnp.where(p != k, -pivot, pivot)
-            f = jnp.where(rows > k, jax.lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False), 0.0)
-            f = f / jnp.where(pivot == 0, 1.0, pivot)
-            return A + (-f[:, None] * A[k][None, :]), det
+            return _eliminate_below(A, rows, k, jnp.where(pivot == 0, 1.0, pivot))[0], det
 
         return jax.lax.fori_loop(0, n, step, (A, det))[1]
     for k in range(n):
@@ -165,18 +179,12 @@ def svd_small(A: Array, *, sweeps: int | None = None) -> tuple[Array, Array, Arr
     tiny = jnp.finfo(dtype).tiny
     pairs = jnp.asarray([(p, q) for p in range(n - 1) for q in range(p + 1, n)], jnp.int32)
 
-    def column(X, j):
-        return jax.lax.dynamic_index_in_dim(X, j, axis=1, keepdims=False)
-
-    def put(X, j, x):
-        return jax.lax.dynamic_update_index_in_dim(X, x, j, axis=1)
-
     def rotate(carry, pq):
         # One rotation per column pair, a scan over the pairs (one copy of the
         # arithmetic in the program, not n (n - 1) / 2).
         U, V = carry
         p, q = pq[0], pq[1]
-        up, uq = column(U, p), column(U, q)
+        up, uq = _column(U, p), _column(U, q)
         alpha, beta, gamma = jnp.sum(up * up), jnp.sum(uq * uq), jnp.sum(up * uq)
         d = beta - alpha
         # t = tan of the rotation that zeroes gamma, the smaller root; no
@@ -189,9 +197,9 @@ def svd_small(A: Array, *, sweeps: int | None = None) -> tuple[Array, Array, Arr
         t = jnp.where(live, 2.0 * gamma * sgn / jnp.where(live, den, 1.0), 0.0)
         c = 1.0 / jnp.sqrt(1.0 + t * t)
         s = c * t
-        U = put(put(U, p, c * up - s * uq), q, s * up + c * uq)
-        vp, vq = column(V, p), column(V, q)
-        V = put(put(V, p, c * vp - s * vq), q, s * vp + c * vq)
+        U = _put_column(_put_column(U, p, c * up - s * uq), q, s * up + c * uq)
+        vp, vq = _column(V, p), _column(V, q)
+        V = _put_column(_put_column(V, p, c * vp - s * vq), q, s * vp + c * vq)
         return (U, V), None
 
     def sweep(carry, _):
