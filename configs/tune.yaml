@@ -2,7 +2,8 @@
 # arm (15 s episodes, physics at 1 kHz, vision at 30 Hz, integer pixels), from
 # 16 initial poses. Adam tunes the constant vision gain lambda and one factor on
 # each of the PI loop's kp and ki (log-parameterised, 3 parameters) by
-# reverse-mode gradients through the whole episode (per-frame remat), then a
+# forward-mode gradients through the whole episode (jax.jacfwd; `gradient:
+# reverse` gives the same gradient at about 2.5x the time), then a
 # 5 x 5 x 5 grid over the same parameters (a factor 4 either way) on the same
 # scenarios, random search and CMA-ES (at the gradient's measured compute) are
 # the baselines, and all run on 16 held-out poses.
@@ -42,7 +43,7 @@ loss:
   image_margin_px: 40.0
   torque_weight: 10.0
 optimizer: {name: adam, learning_rate: 0.15, steps: 25, schedule: cosine, final_fraction: 0.1, clip_norm: null}
-gradient: reverse
+gradient: forward        # jax.jacfwd: the same gradient as reverse mode, half the compile (README, "Gain tuning")
 grid: {points: 5, span: 4.0, batch: 8}
 # Random search and CMA-ES get the compute the gradient method spent, measured in
 # forward-episode equivalents in the same run; a population of 8 (the grid's

@@ -1,10 +1,11 @@
 # Per-joint PI tuning on the MJX arm: the constant vision gain and the twelve
-# PI gains (kp_j, ki_j), 13 log-parameters, by reverse-mode gradients through
+# PI gains (kp_j, ki_j), 13 log-parameters, by forward-mode gradients through
 # 2 s episodes (physics at 1 kHz, vision at 30 Hz), against random search and
 # CMA-ES given the gradient's measured compute (forward-episode equivalents,
 # compiles apart). A 13-parameter grid is not affordable (5^13 points): that is
-# where the gradient should pay off, and what this run measures. Notebook 03
-# runs it; about 5 minutes on 2 CPU cores with a cold compile cache. Adam's
+# where the gradient should pay off, and what this run measures. About 2.4
+# minutes on 2 CPU cores with a cold compile cache (3 in reverse mode: the
+# same results, twice the compile). Adam's
 # steps are about learning_rate in log units: at 0.1, 12 cosine-decayed steps
 # moved lambda by a factor 2 where the baselines found 2.8 (and both baselines
 # beat it); at 0.25 see README "Gain tuning".
@@ -44,7 +45,7 @@ loss:
   image_margin_px: 40.0
   torque_weight: 10.0
 optimizer: {name: adam, learning_rate: 0.25, steps: 12, schedule: cosine, final_fraction: 0.1, clip_norm: null}
-gradient: reverse
+gradient: forward        # jax.jacfwd: the same gradient as reverse mode, half the compile (README, "Gain tuning")
 grid: {points: 0, span: 4.0, batch: 8}
 baselines: {random_search: true, cma: true, cma_sigma0: 0.5, cma_popsize: 8, seed: 0}
 seed: 0

@@ -6,11 +6,12 @@ Cases (``--cases``, comma-separated):
 
 - ``run``: ``jaxservo run`` on its built-in default config (the paper's arm
   experiment in MJX), called in-process as ``jaxservo.cli.main``;
-- ``tune_grad``: one tuning gradient of ``configs/tune.yaml`` (reverse mode
-  through the arm rollout with per-frame remat), called as the README and
+- ``tune_grad``: one tuning gradient of ``configs/tune.yaml`` as shipped
+  (forward mode through the arm rollout), called as the README and
   ``jaxservo tune`` call it: ``tune_runner.compiled(cfg).grad(sc, host_array(theta),
   train)``, after ``tune_runner.setup(cfg)``;
-- ``tune_grad_forward``: the same gradient in forward mode (``gradient: forward``).
+- ``tune_grad_reverse``: the same gradient in reverse mode (``gradient: reverse``,
+  per-frame remat).
 
 Each case runs twice in a new Python process (experiments/bench_latency.py's
 worker, which this benchmark shares): cold with ``JAXSERVO_JAX_CACHE``
@@ -47,8 +48,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FLAG = "--xla_cpu_use_fusion_emitters=false"
 CASES = {
     "run": "jaxservo run (built-in default config: the paper's arm experiment)",
-    "tune_grad": "one tuning gradient, configs/tune.yaml (reverse mode, per-frame remat)",
-    "tune_grad_forward": "one tuning gradient, configs/tune.yaml, gradient: forward",
+    "tune_grad": "one tuning gradient, configs/tune.yaml (as shipped: forward mode)",
+    "tune_grad_reverse": "one tuning gradient, configs/tune.yaml, gradient: reverse (per-frame remat)",
 }
 
 
@@ -80,7 +81,7 @@ def _fmt(d: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--cases", default="run,tune_grad,tune_grad_forward")
+    ap.add_argument("--cases", default="run,tune_grad,tune_grad_reverse")
     ap.add_argument("--out", default="results/bench_compile.json")
     args = ap.parse_args()
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]

@@ -28,9 +28,10 @@ Cases (``--cases``: names or groups, comma-separated; default all):
   folder with the study's cache); ``study_half``: resumed on a copy of that
   folder without its last chunk and its merged results (half the episodes to
   run: the "resume within 5 s plus the remaining episodes" goal);
-- ``tune_grad``: one tuning gradient of ``configs/tune.yaml`` (reverse mode,
-  per-frame remat), as ``experiments/bench_compile.py`` computes it
-  (``tune_grad_forward``: the same in forward mode, only when named);
+- ``tune_grad``: one tuning gradient of ``configs/tune.yaml`` as shipped
+  (``gradient: forward``), as ``experiments/bench_compile.py`` computes it
+  (``tune_grad_reverse``: the same gradient in reverse mode with per-frame
+  remat, only when named);
 - ``depth_tables``: ``jaxservo depth-tables --config configs/depth_tables_quick.yaml``;
 - ``compare_opencv``: ``jaxservo compare-opencv`` (built-in default: 10,000 poses);
 - ``vision_depth``: ``jaxservo vision depth`` on :data:`VISION_DEPTH_YAML` (the
@@ -175,7 +176,7 @@ class _AfterImport:
 # --------------------------------------------------------------------------- the worker
 
 
-def _tune_grad(gradient: str) -> int:
+def _tune_grad(gradient: str | None) -> int:
     import dataclasses
 
     import jax
@@ -187,14 +188,14 @@ def _tune_grad(gradient: str) -> int:
 
     configure_jax()
     cfg = config.load(TuneConfig, os.path.join(ROOT, "configs", "tune.yaml"))
-    cfg = dataclasses.replace(cfg, gradient=gradient)
+    cfg = cfg if gradient is None else dataclasses.replace(cfg, gradient=gradient)
     sc, train, _ = setup(cfg)
     jax.block_until_ready(compiled(cfg).grad(sc, host_array(initial_params(cfg)), train))
     return 0
 
 
 #: The worker's in-process cases (``:name`` in place of a command line).
-PY_CASES = {"tune_grad": lambda: _tune_grad("reverse"), "tune_grad_forward": lambda: _tune_grad("forward")}
+PY_CASES = {"tune_grad": lambda: _tune_grad(None), "tune_grad_reverse": lambda: _tune_grad("reverse")}
 
 
 def worker(result: str, argv: list[str]) -> int:
@@ -443,16 +444,16 @@ def cases() -> list[Case]:
         Case(
             "tune_grad",
             "tune_grad",
-            "one tuning gradient, configs/tune.yaml (reverse mode, per-frame remat), in-process",
+            "one tuning gradient, configs/tune.yaml (as shipped: forward mode), in-process",
             lambda w, p, i: [":tune_grad"],
         )
     )
     out.append(
         Case(
-            "tune_grad_forward",
-            "tune_grad_forward",
-            "one tuning gradient, configs/tune.yaml, gradient: forward, in-process",
-            lambda w, p, i: [":tune_grad_forward"],
+            "tune_grad_reverse",
+            "tune_grad_reverse",
+            "one tuning gradient, configs/tune.yaml, gradient: reverse (per-frame remat), in-process",
+            lambda w, p, i: [":tune_grad_reverse"],
         )
     )
     quick = os.path.join(ROOT, "configs", "depth_tables_quick.yaml")
@@ -494,7 +495,7 @@ def cases() -> list[Case]:
 
 
 #: Cases run only when named (not in the default set).
-NOT_BY_DEFAULT = ("tune_grad_forward",)
+NOT_BY_DEFAULT = ("tune_grad_reverse",)
 
 
 # --------------------------------------------------------------------------- the driver

@@ -524,6 +524,33 @@ def tune_series(rows: list[dict], last: dict, weights: dict, initial: dict) -> d
     }
 
 
+def tune_spend(out: str | Path, summary: dict) -> tuple[dict, float]:
+    """Each method's best training loss so far against its spend, from a tuning
+    run's folder ``out`` and its ``summary`` (:func:`jaxservo.run_tune`'s):
+    ``({method: (spend, best_loss)}, budget)``, the spend in forward-episode
+    equivalents, compiles apart (``summary["cost"]``): a gradient step costs the
+    median warm gradient batch over one forward episode, a forward point its
+    measured seconds; ``budget`` is what the gradient method spent (random
+    search and CMA-ES stop at it). Methods whose CSV is absent are left out."""
+    import pandas as pd
+
+    out = Path(out)
+    cost = summary["cost"]
+    fe = cost["forward_episode_s"]
+
+    def best(x):
+        return np.minimum.accumulate(np.where(np.isfinite(x), x, np.inf))
+
+    h = pd.read_csv(out / "history.csv")
+    step = cost["gradient_batch_s"] / fe
+    curves = {"gradient": (step * np.arange(1, len(h) + 1), best(h["loss"].to_numpy()))}
+    for name, label in (("grid.csv", "grid"), ("random_search.csv", "random search"), ("cma.csv", "CMA-ES")):
+        if (out / name).exists():
+            d = pd.read_csv(out / name)
+            curves[label] = (np.cumsum(d["seconds"].to_numpy()) / fe, best(d["loss"].to_numpy()))
+    return curves, float(cost["budget_forward_equivalents"])
+
+
 def tune_figures(series: dict, initial: float, grid_best: float | None, out: str | Path) -> list[Path]:
     """Three figures of a tuning run (:func:`tune_series` data) into ``out``:
 

@@ -207,9 +207,15 @@ class TuneConfig:
         held-out evaluations in a row (0: never; needs ``heldout_every > 0``).
       loss: the loss weights.
       optimizer: the optax optimizer and its number of steps.
-      gradient: ``reverse`` (``jax.grad`` with per-frame rematerialisation) or
-        ``forward`` (``jax.jacfwd``: cheaper in memory, costlier with many
-        parameters).
+      gradient: ``forward`` (``jax.jacfwd``, the default) or ``reverse``
+        (``jax.grad`` with per-frame rematerialisation): the same gradient
+        (to 2e-6 on configs/tune.yaml). Forward mode carries one tangent per
+        parameter; reverse mode re-runs each frame and transposes MuJoCo's
+        step, a program about twice as large. Measured on 2 cores (README,
+        "Gain tuning"): one gradient of configs/tune.yaml (3 parameters)
+        45 s cold / 8.3 s warm forward against 111 s / 21.7 s reverse; at
+        13 parameters (configs/tune_per_joint.yaml) the same time per
+        gradient episode (221 / 211 ms) and half the compile (49 / 94 s).
       grid: the grid search to compare with.
       baselines: random search and CMA-ES at the gradient method's measured
         compute (:class:`BaselineConfig`).
@@ -232,7 +238,7 @@ class TuneConfig:
     early_stop: int = 0
     loss: LossConfig = LossConfig()
     optimizer: OptimizerConfig = OptimizerConfig()
-    gradient: Literal["reverse", "forward"] = "reverse"
+    gradient: Literal["reverse", "forward"] = "forward"
     grid: GridConfig = GridConfig()
     baselines: BaselineConfig = BaselineConfig()
     seed: Seed = 0

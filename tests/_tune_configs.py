@@ -18,6 +18,7 @@ CAMERA = {
     "heldout_every": 4,  # steps 0, 4 and the last theta; the tuned gains chosen on them
     "gain_form": "adaptive",
     "tune_pi": "none",
+    "gradient": "reverse",  # jax.grad with per-frame remat (the default is forward mode)
     "optimizer": {"steps": 8, "learning_rate": 0.2},
     "grid": {"points": 3, "span": 2.0, "batch": 9},
     # CMA-ES's population = the grid's batch: the grid, the random search and
@@ -42,6 +43,7 @@ ARM = {
     "train_episodes": 2,
     "heldout_episodes": 1,
     "tune_pi": "scale",
+    "gradient": "reverse",
     "grid": {"points": 0},
     "seed": 1,
 }
@@ -91,6 +93,7 @@ LOOP = {
         "gain": {"l0": 1.0, "linf": 1.0, "l0_slope": 0.0},
     },
     "gain_form": "constant",
+    "gradient": "forward",  # run_tune in forward mode (CAMERA's runs reverse mode)
     "also_tune": ["continuity_rate", "v_max", "w_max_deg"],
     "bounds": [{"param": "lambda", "low": 0.5, "high": 4.0}, {"param": "v_max", "high": 0.08}],
     "optimizer": {"steps": 6, "learning_rate": 0.3},

@@ -17,6 +17,18 @@ configure_jax("float64", min_compile_time_s=_jobs.MIN_COMPILE_TIME_S)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+def pytest_collection_modifyitems(config, items):
+    """``slow`` tests run only where the ``-m`` expression names ``slow``: the
+    default run (its expression deselects them) and ``-m tier2`` leave them out,
+    ``-m slow`` runs them."""
+    if "slow" in (config.option.markexpr or ""):
+        return
+    slow = [item for item in items if item.get_closest_marker("slow") is not None]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [item for item in items if item.get_closest_marker("slow") is None]
+
+
 @pytest.fixture(scope="session", autouse=True)
 def background_jobs(request, tmp_path_factory):
     """Start the background jobs that the selected test files use (in the

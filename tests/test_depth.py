@@ -253,45 +253,54 @@ def test_no_real_root_agrees_with_opencv():
 
 
 def _central_fd(f, x, h):
+    """Central differences of ``f`` at ``x`` (1-D) with one step per component."""
     x = np.asarray(x, np.float64)
+    h = np.broadcast_to(np.asarray(h, np.float64), x.shape)
     out = []
-    for idx in np.ndindex(x.shape):
+    for i in range(x.shape[0]):
         e = np.zeros_like(x)
-        e[idx] = h
-        out.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
-    return np.stack(out, axis=-1).reshape(np.asarray(f(x)).shape + x.shape)
+        e[i] = h[i]
+        out.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h[i]))
+    return np.stack(out, axis=-1)
 
 
 GRAD_RTOL = 1e-6
 
 
-def _check_grad(f, x, h, *, reverse=False):
-    """Forward mode against central differences; with ``reverse``, also reverse
-    mode (the transpose of the custom JVP) against forward mode."""
-    x = jnp.asarray(x, jnp.float64)
+def _check_grad(f, blocks, *, reverse=False):
+    """Forward mode against central differences, block by block (each block's
+    tolerance GRAD_RTOL of its largest difference quotient); with ``reverse``,
+    also reverse mode (the transpose of the custom JVP) against forward mode. ``blocks``: (name, value, step) in the order of ``f``'s packed
+    1-D argument. One function of all the inputs: three compiles, not three per input."""
+    x = jnp.concatenate([jnp.ravel(jnp.asarray(v, jnp.float64)) for _, v, _ in blocks])
+    sizes = [int(np.size(v)) for _, v, _ in blocks]
+    h = np.concatenate([np.full(n, step) for n, (_, _, step) in zip(sizes, blocks, strict=True)])
     fd = _central_fd(jax.jit(f), x, h)
     jf = np.asarray(jax.jit(jax.jacfwd(f))(x))
-    scale = np.abs(fd).max()
-    np.testing.assert_allclose(jf, fd, atol=GRAD_RTOL * scale)
-    if reverse:
-        jr = np.asarray(jax.jit(jax.jacrev(f))(x))
-        np.testing.assert_allclose(jr, jf, atol=1e-12 * scale)
+    jr = np.asarray(jax.jit(jax.jacrev(f))(x)) if reverse else None
+    for (name, _, _), a, b in zip(blocks, np.cumsum([0, *sizes[:-1]]), np.cumsum(sizes), strict=True):
+        scale = np.abs(fd[..., a:b]).max()
+        assert scale > 0, name
+        np.testing.assert_allclose(jf[..., a:b], fd[..., a:b], atol=GRAD_RTOL * scale, err_msg=name)
+        if reverse:
+            np.testing.assert_allclose(jr[..., a:b], jf[..., a:b], atol=1e-12 * scale, err_msg=name)
 
 
 @pytest.mark.tier2
 def test_triplet_gradients():
+    """The depths' derivatives in the pixels, the object's distances and the
+    intrinsics (fx, fy, cx, cy) at once."""
     cam = js.flea3()
     P, d = _table("III")
     uv = jnp.asarray(project(P[None])[0])
     zp = jnp.asarray(P[:, 2])
-    _check_grad(lambda u: js.depth_from_triplet(cam, u, jnp.asarray(d), z_prior=zp).z, uv, 1e-4, reverse=True)
-    _check_grad(lambda dd: js.depth_from_triplet(cam, uv, dd, z_prior=zp).z, d, 1e-7)
+    k = jnp.stack([cam.fx, cam.fy, cam.cx, cam.cy])
 
-    def of_intrinsics(k):
-        c = js.Camera(k[0], k[1], k[2], k[3])
-        return js.depth_from_triplet(c, uv, jnp.asarray(d), z_prior=zp).z
+    def f(x):
+        c = js.Camera(x[9], x[10], x[11], x[12])
+        return js.depth_from_triplet(c, x[:6].reshape(3, 2), x[6:9], z_prior=zp).z
 
-    _check_grad(of_intrinsics, jnp.stack([cam.fx, cam.fy, cam.cx, cam.cy]), 1e-3)
+    _check_grad(f, [("uv", uv, 1e-4), ("distances", d, 1e-7), ("intrinsics", k, 1e-3)], reverse=True)
 
 
 @pytest.mark.tier2
@@ -301,21 +310,24 @@ def test_triplet_gradients():
 )
 def test_face_gradients(rounded, seed):
     """The derivative of the returned estimate, where the refinement is stationary
-    (see test_face_refinement_is_stationary for how often it is)."""
+    (see test_face_refinement_is_stationary for how often it is), in the pixels,
+    the rectangle's sides and the focal length at once."""
     cam = js.flea3()
     P = random_squares(seed=seed, n=1, depth_range=(0.3, 0.4), max_tilt=0.6)[0]
     uv = project(P[None])[0]
     uv = jnp.asarray(np.round(uv) if rounded else uv)
+
+    def f(x):
+        c = js.Camera(x[10], x[10], cam.cx, cam.cy)
+        return js.depth_from_face(c, x[:8].reshape(4, 2), js.Rectangle(x[8], x[9])).z
+
     # This pose is strongly non-linear (a 1e-2 px step changes the slope by 10 %): small steps.
-    _check_grad(lambda u: js.depth_from_face(cam, u, js.square()).z, uv, 1e-6, reverse=rounded)
-    _check_grad(
-        lambda a: js.depth_from_face(cam, uv, js.Rectangle(a[0], a[1])).z, jnp.array([0.02, 0.02]), 1e-10
-    )
-
-    def of_focal(f):
-        return js.depth_from_face(js.Camera(f[0], f[0], cam.cx, cam.cy), uv, js.square()).z
-
-    _check_grad(of_focal, jnp.array([cam.fx]), 1e-5)
+    blocks = [
+        ("uv", uv, 1e-6),
+        ("sides", jnp.array([0.02, 0.02]), 1e-10),
+        ("focal", jnp.array([cam.fx]), 1e-5),
+    ]
+    _check_grad(f, blocks, reverse=rounded)
 
 
 @pytest.mark.tier2

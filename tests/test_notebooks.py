@@ -35,7 +35,7 @@ def test_notebook_runs(path):
 def test_notebooks_are_stored_without_outputs():
     import json
 
-    assert len(NOTEBOOKS) == 4
+    assert len(NOTEBOOKS) == 5
     for path in NOTEBOOKS:
         nb = json.loads(path.read_text())
         for cell in nb["cells"]:

@@ -601,6 +601,17 @@ def test_custom_loss_and_loop_values_through_run_tune(tmp_path):
         np.testing.assert_allclose(ratio[:-1], hist[k] / dict(quantities(cfg))[k], rtol=1e-12)
     np.testing.assert_allclose(series["terms"]["velocity"][:-1], cfg.loss.velocity_weight * hist["velocity"])
     assert series["heldout"][0].tolist()[:-1] == list(range(len(hist)))
+    # the spend curves (notebooks 03 and 05): the best loss so far against forward-episode equivalents
+    curves, budget = plots.tune_spend(out, s)
+    assert set(curves) == {"gradient", "random search", "CMA-ES"}
+    assert budget == s["cost"]["budget_forward_equivalents"]
+    fe = s["cost"]["forward_episode_s"]
+    x, y = curves["gradient"]
+    np.testing.assert_allclose(x, s["cost"]["gradient_batch_s"] / fe * np.arange(1, len(hist) + 1), rtol=1e-12)
+    assert np.all(np.diff(y) <= 0) and y[-1] == pytest.approx(hist["loss"].min(), rel=1e-12)
+    x, y = curves["random search"]
+    assert y[-1] == pytest.approx(rs["loss"].min(), rel=1e-12)
+    np.testing.assert_allclose(x[-1], rs["seconds"].sum() / fe, rtol=1e-12)
 
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     with pytest.raises(TuneError, match="another loss"):
