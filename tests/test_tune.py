@@ -607,7 +607,9 @@ def test_custom_loss_and_loop_values_through_run_tune(tmp_path):
     assert budget == s["cost"]["budget_forward_equivalents"]
     fe = s["cost"]["forward_episode_s"]
     x, y = curves["gradient"]
-    np.testing.assert_allclose(x, s["cost"]["gradient_batch_s"] / fe * np.arange(1, len(hist) + 1), rtol=1e-12)
+    np.testing.assert_allclose(
+        x, s["cost"]["gradient_batch_s"] / fe * np.arange(1, len(hist) + 1), rtol=1e-12
+    )
     assert np.all(np.diff(y) <= 0) and y[-1] == pytest.approx(hist["loss"].min(), rel=1e-12)
     x, y = curves["random search"]
     assert y[-1] == pytest.approx(rs["loss"].min(), rel=1e-12)
