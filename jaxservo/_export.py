@@ -312,24 +312,6 @@ def _trace_entry(path: Path, fun: Callable, raw: list, impls: list, treedef) -> 
     return jax.export.deserialize(blob), box["tree"]
 
 
-def keep_traced(kind: str, fun: Callable, args: tuple, parts: tuple) -> None:
-    """Write :func:`kept_program`'s entry for the same arguments, without
-    compiling it: a thread that runs it ahead of the caller's
-    :func:`kept_program` takes the tracing (Python) off the caller's path, and
-    the caller, waiting on the entry's lock meanwhile, only reads the entry and
-    compiles. Does nothing without a cache or where the entry exists; never
-    raises (the caller traces as before)."""
-    try:
-        path, raw, impls, _, treedef = _kept_key(kind, args, parts)
-        if path is None:
-            return
-        with _lock(path):
-            if not path.is_file():
-                _trace_entry(path, fun, raw, impls, treedef)
-    except Exception:  # noqa: BLE001, S110 (the caller's kept_program traces it)
-        pass
-
-
 def _compile(path: Path, fun: Callable, raw: list, impls: list, treedef) -> tuple:
     """``(executable, output treedef)`` of the entry at ``path``: loaded, or traced
     and written first; an unreadable entry is deleted (and raises)."""

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxservo._chunks import map_chunks, n_chunks, split
-from jaxservo._export import keep_traced, kept_outputs, kept_program
+from jaxservo._export import kept_outputs, kept_program
 from jaxservo.arm import HOME_Q, Arm, load_mj_model, look_at, make_arm, solve_ik, target_face
 from jaxservo.camera import Camera, in_view, project, quantize
 from jaxservo.config import ConfigError, Note
@@ -417,13 +417,14 @@ def _rule_batch(cfg: RunConfig, sc: Scenario):
 
 
 def prepare_run(cfg: RunConfig) -> None:
-    """Trace :func:`run_scenario`'s rollout program ahead of its setup, on a
-    placeholder scenario of the same shapes (the setup program's abstract
-    results as zeros), and keep it (:func:`jaxservo._export.keep_traced`):
-    ``jaxservo run`` calls it in a thread while its preflight runs the setup,
-    so the rollout's tracing (Python) runs beside the setup's XLA compile and
-    the run only compiles. Nothing is compiled or run here; without a
-    persistent cache it does nothing."""
+    """Trace and compile :func:`run_scenario`'s rollout program ahead of its
+    setup, on a placeholder scenario of the same shapes (the setup program's
+    abstract results as zeros), through :func:`jaxservo._export.kept_program`:
+    ``jaxservo run`` calls it in a thread while its preflight runs the setup, so
+    the rollout's tracing and XLA compile run beside the setup's, and the run
+    finds the rollout's executable compiled (kept_program's per-entry lock makes
+    the run wait for a compile in flight instead of starting its own). Nothing
+    runs here; without a persistent cache it does nothing."""
     if not jax.config.jax_compilation_cache_dir:
         return
     arm = _scenario_arm(cfg, None)
@@ -432,7 +433,7 @@ def prepare_run(cfg: RunConfig) -> None:
     sc = _assemble(cfg, arm, jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes))
     _, eps, key_data = _rule_batch(cfg, sc)
     chunk = split((eps, key_data), n_chunks(len(key_data)))[0]
-    keep_traced(*_rollout_entry(arm, sc.target, *chunk, frames=cfg.frames(arm), settings=cfg.settings()))
+    kept_program(*_rollout_entry(arm, sc.target, *chunk, frames=cfg.frames(arm), settings=cfg.settings()))
 
 
 def run_scenario(cfg: RunConfig, progress: Callable[[str], None] = lambda s: None):

@@ -202,35 +202,10 @@ def test_kept_program_takes_new_arguments_of_its_shapes(export_cache):
         np.testing.assert_array_equal(np.asarray(kept(*a)), np.asarray(jax.jit(noisy)(*a)))
 
 
-def test_keep_traced_writes_the_entry_kept_program_loads(export_cache):
-    """keep_traced traces and writes the entry (no executable); kept_program
-    then only loads it: the function is traced once in all."""
-    want = jax.jit(_tiny)(*_TINY_ARGS)
-    n = len(_TRACES)
-    _export.keep_traced("tiny", _tiny, _TINY_ARGS, ("test",))
-    (path,) = export_cache.glob("tiny-*.jxe")
-    assert len(_TRACES) == n + 1 and path not in _export._KEPT
-    _export.keep_traced("tiny", _tiny, _TINY_ARGS, ("test",))  # the entry exists: nothing
-    run = _tiny_run()
-    assert run is not None and len(_TRACES) == n + 1
-    _assert_same(run(), want)
-
-
-def test_keep_traced_never_raises_and_needs_a_cache(export_cache):
-    def broken(x, target, d):
-        raise RuntimeError("not traceable")
-
-    _export.keep_traced("broken", broken, _TINY_ARGS, ())
-    assert not list(export_cache.glob("broken-*"))
-    jax.config.update("jax_compilation_cache_dir", None)
-    n = len(_TRACES)
-    _export.keep_traced("tiny", _tiny, _TINY_ARGS, ("test",))
-    assert len(_TRACES) == n
-
-
 def test_kept_program_waits_for_a_thread_tracing_the_same_entry(export_cache):
-    """While another thread traces the entry (keep_traced), kept_program waits on
-    its lock and loads what that thread wrote: traced once, never twice."""
+    """While another thread traces and compiles the entry (kept_program, as
+    jaxservo run's prepare thread), a second kept_program waits on its lock and
+    takes that thread's executable: traced once, never twice."""
     import threading
 
     started, release = threading.Event(), threading.Event()
@@ -241,7 +216,7 @@ def test_kept_program_waits_for_a_thread_tracing_the_same_entry(export_cache):
         return _tiny(x, target, d)
 
     n = len(_TRACES)
-    t = threading.Thread(target=_export.keep_traced, args=("slow", slow, _TINY_ARGS, ()))
+    t = threading.Thread(target=_export.kept_program, args=("slow", slow, _TINY_ARGS, ()))
     t.start()
     assert started.wait(60)
     box = {}
@@ -258,10 +233,10 @@ def test_kept_program_waits_for_a_thread_tracing_the_same_entry(export_cache):
     _assert_same(box["run"](), jax.jit(_tiny)(*_TINY_ARGS))
 
 
-def test_prepare_run_keeps_the_entry_the_run_loads(export_cache, monkeypatch):
-    """jaxservo run's prepare (the rollout traced beside the preflight, on a
-    placeholder scenario) names the same kept entry as the run's own rollout,
-    so the run only loads it."""
+def test_prepare_run_compiles_the_program_the_run_takes(export_cache, monkeypatch):
+    """jaxservo run's prepare (the rollout traced and compiled beside the
+    preflight, on a placeholder scenario) compiles the same kept entry as the
+    run's own rollout, so the run takes its executable and compiles nothing."""
     from jaxservo import scenario
     from jaxservo._chunks import n_chunks, split
 
@@ -269,14 +244,21 @@ def test_prepare_run_keeps_the_entry_the_run_loads(export_cache, monkeypatch):
     sc = build_scenario(cfg)
     _, eps, key_data = scenario._rule_batch(cfg, sc)
     chunk = split((eps, key_data), n_chunks(len(key_data)))[0]
-    entry = scenario._rollout_entry(
+    kind, fun, args, parts = scenario._rollout_entry(
         sc.arm, sc.target, *chunk, frames=cfg.frames(sc.arm), settings=cfg.settings()
     )
-    traced = []
-    monkeypatch.setattr(_export, "_trace_entry", lambda path, *a: traced.append(path))
+    compiled = []  # the entries compiled (traced and XLA-compiled), without the work
+
+    def fake_compile(path, *a):
+        compiled.append(path)
+        return (lambda *xs: xs), jax.tree.structure(0)
+
+    monkeypatch.setattr(_export, "_compile", fake_compile)
     scenario.prepare_run(cfg)
-    kind, _, args, parts = entry
-    assert traced == [_export._kept_key(kind, args, parts)[0]]
+    path = _export._kept_key(kind, args, parts)[0]
+    assert compiled == [path]
+    run = _export.kept_program(kind, fun, args, parts)  # the run's own request
+    assert run is not None and run.path == path and compiled == [path]
 
 
 def _entry(export_cache):
