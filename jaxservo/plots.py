@@ -551,6 +551,26 @@ def tune_spend(out: str | Path, summary: dict) -> tuple[dict, float]:
     return curves, float(cost["budget_forward_equivalents"])
 
 
+def tune_spend_figure(curves: dict, budget: float, title: str, path: str | Path) -> Path:
+    """``spend.png`` of a tuning run: each method's best training loss so far
+    against its spend in forward-episode equivalents (:func:`tune_spend`'s
+    ``curves`` and ``budget``, the gradient method's spend, drawn as a line)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5, 4.0))
+    ax = fig.subplots()
+    for (label, (x, y)), style in zip(curves.items(), ["o-", "s--", "^:", "v-."], strict=False):
+        ax.plot(x, np.where(np.isfinite(y), y, np.nan), style, ms=3, label=label)
+    ax.axvline(budget, color="0.5", lw=0.8, label="the gradient's spend")
+    ax.set_xscale("log")
+    ax.set_xlabel("forward-episode equivalents (compiles apart)")
+    ax.set_ylabel("best training loss so far")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return _save(fig, Path(path))
+
+
 def tune_figures(series: dict, initial: float, grid_best: float | None, out: str | Path) -> list[Path]:
     """Three figures of a tuning run (:func:`tune_series` data) into ``out``:
 

@@ -22,6 +22,8 @@ Layout of a tuning folder::
                        compile time, forward-episode equivalents), peak memory
     loss_curve.png, loss_terms.png, gains.png   the loss (training, held-out), each
                        weighted loss term and each tuned quantity per step
+    spend.png          each method's best training loss against its spend in
+                       forward-episode equivalents (plots.tune_spend)
 
 Cost accounting: the run measures the time of a forward call of ``grid.batch``
 points on the training batch (the program the grid, the random search and CMA-ES
@@ -888,12 +890,10 @@ def run_tune(
         "heldout_loss": held_last["heldout_loss"],
     }
     series = plots.tune_series(rows, last_row, dataclasses.asdict(cfg.loss), dict(quantities(cfg)))
-    summary["figures"] = [
-        str(p.name)
-        for p in plots.tune_figures(
-            series, summary["train_loss_initial"], summary["grid_best_train_loss"], out
-        )
-    ]
+    figures = plots.tune_figures(series, summary["train_loss_initial"], summary["grid_best_train_loss"], out)
+    title = f"{cfg.name}: {len(param_names(cfg))} parameters at equal compute"
+    figures.append(plots.tune_spend_figure(*plots.tune_spend(out, summary), title, out / "spend.png"))
+    summary["figures"] = [str(p.name) for p in figures]
     write_json(out / "summary.json", summary)
     io.mark_complete(out, "tune")
     summary["text"] = _format_summary(summary) + "\n\n" + text + "\n\n" + table + "\n" + note

@@ -589,7 +589,8 @@ def test_custom_loss_and_loop_values_through_run_tune(tmp_path):
     assert held["tuned"]["loss"] <= held["initial"]["loss"]
     rs = pd.read_csv(out / "random_search.csv")
     assert s["baseline_best"]["random_search"]["train_loss"] == pytest.approx(rs["loss"].min(), rel=1e-12)
-    for png in ("loss_curve.png", "loss_terms.png", "gains.png"):
+    assert s["figures"] == ["loss_curve.png", "loss_terms.png", "gains.png", "spend.png"]
+    for png in s["figures"]:
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
 
     from jaxservo import plots
