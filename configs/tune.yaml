@@ -3,7 +3,7 @@
 # 16 initial poses. Adam tunes the constant vision gain lambda and one factor on
 # each of the PI loop's kp and ki (log-parameterised, 3 parameters) by
 # forward-mode gradients through the whole episode (jax.jacfwd; `gradient:
-# reverse` gives the same gradient at about 2.5x the time), then a
+# reverse` gives the same gradient at about twice the time), then a
 # 5 x 5 x 5 grid over the same parameters (a factor 4 either way) on the same
 # scenarios, random search and CMA-ES (at the gradient's measured compute) are
 # the baselines, and all run on 16 held-out poses.

@@ -213,7 +213,7 @@ class TuneConfig:
         parameter; reverse mode re-runs each frame and transposes MuJoCo's
         step, a program about twice as large. Measured on 2 cores (README,
         "Gain tuning"): one gradient of configs/tune.yaml (3 parameters)
-        45 s cold / 8.3 s warm forward against 111 s / 21.7 s reverse; at
+        50.3 s cold / 9.5 s warm forward against 96.0 s / 17.1 s reverse; at
         13 parameters (configs/tune_per_joint.yaml) the same time per
         gradient episode (221 / 211 ms) and half the compile (49 / 94 s).
       grid: the grid search to compare with.

@@ -23,10 +23,12 @@ def pytest_collection_modifyitems(config, items):
     ``-m slow`` runs them."""
     if "slow" in (config.option.markexpr or ""):
         return
-    slow = [item for item in items if item.get_closest_marker("slow") is not None]
+    keep, slow = [], []
+    for item in items:
+        (slow if item.get_closest_marker("slow") is not None else keep).append(item)
     if slow:
         config.hook.pytest_deselected(items=slow)
-        items[:] = [item for item in items if item.get_closest_marker("slow") is None]
+        items[:] = keep
 
 
 @pytest.fixture(scope="session", autouse=True)
